@@ -1,0 +1,61 @@
+// Pinhole camera in the OpenCV convention (camera frame: x right, y down,
+// z forward), so image y points down as METHOD.md asks. Holds ray generation,
+// the projection pi, its Jacobian, and the projected-area Jacobian J_A.
+#pragma once
+#include <cmath>
+
+#include "linalg.h"
+
+namespace tigd {
+
+struct Intrinsics {
+    int width = 0, height = 0;
+    double fx = 1, fy = 1, cx = 0, cy = 0;
+};
+
+// Direction (camera frame, unnormalised) of the ray through image point (u, v).
+inline Vec3 camera_ray_dir(const Intrinsics& k, double u, double v) {
+    return {(u - k.cx) / k.fx, (v - k.cy) / k.fy, 1.0};
+}
+
+// |cos| between view ray and surface below which the area Jacobian is
+// clamped: its log-derivative grows like 1/cos at grazing angles. The bias
+// this causes is on the order of kGrazingCos relative (see README).
+constexpr double kGrazingCos = 1e-3;
+
+struct Projection {
+    bool valid = false;     // false when the point is not in front of the camera
+    double u = 0, v = 0;    // image position, pixels
+    double du[3], dv[3];    // rows of d(u, v) / d x_cam
+    double logJ = 0;        // log J_A = log(fx fy |n.x| / z^3)
+    Vec3 dlogJ_dx, dlogJ_dn;
+};
+
+inline Projection project(const Intrinsics& k, const Vec3& xc, const Vec3& nc) {
+    Projection p;
+    const double z = xc.z;
+    if (!(z > 0)) return p;
+    p.valid = true;
+    const double iz = 1.0 / z;
+    p.u = k.fx * xc.x * iz + k.cx;
+    p.v = k.fy * xc.y * iz + k.cy;
+    p.du[0] = k.fx * iz; p.du[1] = 0; p.du[2] = -k.fx * xc.x * iz * iz;
+    p.dv[0] = 0; p.dv[1] = k.fy * iz; p.dv[2] = -k.fy * xc.y * iz * iz;
+
+    const double nx = dot(nc, xc);
+    const double r2 = dot(xc, xc);
+    const double qmin = kGrazingCos * std::sqrt(r2);
+    const Vec3 dz{0, 0, -3.0 * iz};
+    if (std::fabs(nx) >= qmin) {
+        p.logJ = std::log(k.fx * k.fy * std::fabs(nx)) - 3.0 * std::log(z);
+        p.dlogJ_dx = (1.0 / nx) * nc + dz;
+        p.dlogJ_dn = (1.0 / nx) * xc;
+    } else {  // clamped: J uses qmin = kGrazingCos |x|, independent of n
+        p.logJ = std::log(k.fx * k.fy * qmin) - 3.0 * std::log(z);
+        p.dlogJ_dx = (1.0 / r2) * xc + dz;
+        p.dlogJ_dn = Vec3{};
+    }
+    return p;
+}
+
+}  // namespace tigd

@@ -1,0 +1,76 @@
+// Embree objects: a shared device, one BVH per mesh (built once, kept while
+// the Python Mesh lives) and a top-level scene of instances built per call.
+// The top level is tiny (one instance per mesh), so building it per call
+// costs microseconds, re-commits no mesh BVH, and leaves no shared mutable
+// state between concurrent renders.
+#pragma once
+#include <embree3/rtcore.h>
+
+#include <cstdint>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "linalg.h"
+#include "params.h"
+
+namespace tigd {
+
+class Device {
+  public:
+    Device();
+    ~Device();
+    Device(const Device&) = delete;
+    Device& operator=(const Device&) = delete;
+    RTCDevice get() const { return device_; }
+    // Throws std::runtime_error if Embree reported an error since the last check.
+    void check(const char* what) const;
+    // The process-wide device; released when no mesh or scene holds it.
+    static std::shared_ptr<Device> shared();
+
+  private:
+    RTCDevice device_ = nullptr;
+};
+
+class MeshBVH {
+  public:
+    // vertices: V*3 (rest frame), faces: F*3 vertex indices (validated in Python)
+    MeshBVH(const double* vertices, int64_t num_vertices, const int64_t* faces, int64_t num_faces);
+    ~MeshBVH();
+    MeshBVH(const MeshBVH&) = delete;
+    MeshBVH& operator=(const MeshBVH&) = delete;
+
+    RTCScene scene() const { return scene_; }
+    int64_t num_faces() const { return static_cast<int64_t>(faces_.size() / 3); }
+    // Rest-frame point at barycentrics (b1, b2) of face f.
+    Vec3 point(uint32_t f, double b1, double b2) const;
+    // Unnormalised rest-frame face normal (zero for a degenerate face).
+    Vec3 face_normal(uint32_t f) const;
+    const std::shared_ptr<Device>& device() const { return device_; }
+
+  private:
+    Vec3 vertex(uint32_t i) const { return {vertices_[3 * i], vertices_[3 * i + 1], vertices_[3 * i + 2]}; }
+    std::shared_ptr<Device> device_;
+    RTCScene scene_ = nullptr;
+    std::vector<double> vertices_;
+    std::vector<uint32_t> faces_;
+};
+
+// The scene of one render call: the meshes placed by their current poses.
+class TopLevel {
+  public:
+    TopLevel(const std::vector<std::shared_ptr<MeshBVH>>& meshes, const ParamSet& params,
+             const std::vector<double>& pivots);
+    ~TopLevel();
+    TopLevel(const TopLevel&) = delete;
+    TopLevel& operator=(const TopLevel&) = delete;
+    RTCScene scene() const { return scene_; }
+    const MeshBVH& mesh(unsigned id) const { return *meshes_[id]; }
+
+  private:
+    std::vector<std::shared_ptr<MeshBVH>> meshes_;
+    std::shared_ptr<Device> device_;
+    RTCScene scene_ = nullptr;
+};
+
+}  // namespace tigd

@@ -1,0 +1,80 @@
+// Separable pixel reconstruction filters W(u) = w(dx) w(dy), each normalised
+// so that the 2D integral is 1 (METHOD.md section 1).
+#pragma once
+#include <cmath>
+#include <stdexcept>
+#include <string>
+
+namespace tigd {
+
+enum class FilterKind { Box = 0, Tent = 1, Gaussian = 2 };
+
+struct Filter {
+    FilterKind kind = FilterKind::Gaussian;
+    double radius = 2.0;
+    double sigma = 0.5;
+    double tail = 0.0;   // gaussian value at the radius, subtracted so w is continuous
+    double norm = 1.0;   // 1 / integral of the 1D profile
+
+    static Filter make(int kind_id) {
+        Filter f;
+        f.kind = static_cast<FilterKind>(kind_id);
+        switch (f.kind) {
+            case FilterKind::Box: f.radius = 0.5; f.norm = 1.0; break;
+            case FilterKind::Tent: f.radius = 1.0; f.norm = 1.0; break;
+            case FilterKind::Gaussian: {
+                f.radius = 2.0;
+                f.sigma = 0.5;
+                f.tail = std::exp(-f.radius * f.radius / (2 * f.sigma * f.sigma));
+                const double integral = f.sigma * std::sqrt(2 * M_PI) * std::erf(f.radius / (f.sigma * std::sqrt(2.0))) -
+                                        2 * f.radius * f.tail;
+                f.norm = 1.0 / integral;
+                break;
+            }
+            default: throw std::invalid_argument("unknown filter id " + std::to_string(kind_id));
+        }
+        return f;
+    }
+
+    // Pixels of margin outside the image whose samples still reach it.
+    int band() const { return static_cast<int>(std::ceil(radius - 0.5)); }
+
+    // 1D profile w(s) and its derivative dw/ds; zero outside (-radius, radius).
+    void eval(double s, double& w, double& dw) const {
+        const double a = std::fabs(s);
+        if (a >= radius) { w = 0; dw = 0; return; }
+        switch (kind) {
+            case FilterKind::Box: w = norm; dw = 0; return;
+            case FilterKind::Tent: w = norm * (1 - a); dw = s > 0 ? -norm : norm; return;
+            default: {
+                const double e = std::exp(-s * s / (2 * sigma * sigma));
+                w = norm * (e - tail);
+                dw = -norm * e * s / (sigma * sigma);
+                return;
+            }
+        }
+    }
+};
+
+// The pixels (along one axis) that a sample at continuous position `u`
+// reaches, with weights and derivatives with respect to u. At most 4 taps
+// for radius 2.
+struct FilterTaps {
+    static constexpr int kMax = 5;
+    int first = 0, count = 0;
+    double w[kMax], dw[kMax];
+
+    void compute(const Filter& f, double u) {
+        // pixel p has centre p + 0.5 and is reached when |p + 0.5 - u| < radius
+        first = static_cast<int>(std::floor(u - 0.5 - f.radius)) + 1;
+        count = 0;
+        for (int p = first; p + 0.5 - u < f.radius && count < kMax; ++p, ++count) {
+            double wi, dwi;
+            f.eval(p + 0.5 - u, wi, dwi);
+            w[count] = wi;
+            dw[count] = -dwi;  // d/du of w(p + 0.5 - u)
+        }
+    }
+};
+
+}  // namespace tigd

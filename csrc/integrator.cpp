@@ -1,0 +1,333 @@
+#include "integrator.h"
+
+#include <cmath>
+#include <limits>
+
+#include "sample_eval.h"
+#include "sampler.h"
+
+namespace tigd {
+
+namespace {
+constexpr int kBandRows = 8;   // >= 2 * filter reach + 1, so same-parity bands are disjoint
+constexpr int kPacket = 4;     // 4x4 pixels per packet of 16 rays
+constexpr int kRecordChunk = 4096;
+
+ParamSet zeros_like(const ParamSet& p) {
+    ParamSet z;
+    z.resize(p.num_meshes, p.num_lights);
+    return z;
+}
+
+// Fills a packet of primary rays from the camera centre through (us, vs).
+void make_primary_packet(const Settings& s, const Mat3& Rc, const Vec3& tc, const double* us, const double* vs,
+                         RTCRayHit16& rh, Vec3* dirs) {
+    for (int i = 0; i < 16; ++i) {
+        dirs[i] = mul(Rc, camera_ray_dir(s.intr, us[i], vs[i]));
+        rh.ray.org_x[i] = static_cast<float>(tc.x);
+        rh.ray.org_y[i] = static_cast<float>(tc.y);
+        rh.ray.org_z[i] = static_cast<float>(tc.z);
+        rh.ray.dir_x[i] = static_cast<float>(dirs[i].x);
+        rh.ray.dir_y[i] = static_cast<float>(dirs[i].y);
+        rh.ray.dir_z[i] = static_cast<float>(dirs[i].z);
+        rh.ray.tnear[i] = 0.0f;
+        rh.ray.tfar[i] = std::numeric_limits<float>::infinity();
+        rh.ray.time[i] = 0.0f;
+        rh.ray.mask[i] = 0xFFFFFFFFu;
+        rh.ray.id[i] = i;
+        rh.ray.flags[i] = 0;
+        rh.hit.geomID[i] = RTC_INVALID_GEOMETRY_ID;
+        rh.hit.instID[0][i] = RTC_INVALID_GEOMETRY_ID;
+    }
+}
+
+// A shadow ray from o toward the light at o + dir, stopping just short of it.
+void set_shadow_lane(RTCRay16& sr, int i, const Vec3& o, const Vec3& dir) {
+    sr.org_x[i] = static_cast<float>(o.x);
+    sr.org_y[i] = static_cast<float>(o.y);
+    sr.org_z[i] = static_cast<float>(o.z);
+    sr.dir_x[i] = static_cast<float>(dir.x);
+    sr.dir_y[i] = static_cast<float>(dir.y);
+    sr.dir_z[i] = static_cast<float>(dir.z);
+    sr.tnear[i] = 0.0f;
+    sr.tfar[i] = 1.0f - 1e-4f;
+    sr.time[i] = 0.0f;
+    sr.mask[i] = 0xFFFFFFFFu;
+    sr.id[i] = i;
+    sr.flags[i] = 0;
+}
+
+// Shadow-ray origin: off the surface by more than float32 rounding of the hit.
+Vec3 shadow_origin(const Settings& s, const Vec3& x, const Vec3& n) {
+    const double scale = std::max({std::fabs(x.x), std::fabs(x.y), std::fabs(x.z)});
+    return x + (s.ray_eps + 1e-5 * scale) * n;
+}
+
+std::vector<double> background_image(const Settings& s) {
+    // Misses contribute W (b - b) = 0: the constant background is a control
+    // variate, so a constant background is exact in every pixel, and the
+    // image is b + sum_i W (L_i - b) / spp, still linear and unbiased.
+    std::vector<double> img(static_cast<size_t>(s.intr.width) * s.intr.height * 3);
+    for (size_t i = 0; i < img.size(); ++i) img[i] = s.background[i % 3];
+    return img;
+}
+}  // namespace
+
+Integrator::Integrator(const std::vector<std::shared_ptr<MeshBVH>>& meshes, const Settings& settings,
+                       const ParamSet& params)
+    : s_(settings), p_(params), top_(new TopLevel(meshes, params, settings.pivots)), band_px_(settings.filter.band()) {}
+
+int Integrator::num_bands() const {
+    const int rows = s_.intr.height + 2 * band_px_;
+    return (rows + kBandRows - 1) / kBandRows;
+}
+
+void Integrator::for_bands_two_phase(const std::function<void(int)>& f, const Poll& poll) const {
+    const int n = num_bands();
+    for (int parity = 0; parity < 2; ++parity)
+        parallel_for((n - parity + 1) / 2, s_.threads, [&](int i) { f(2 * i + parity); }, poll);
+}
+
+template <class Consume>
+void Integrator::trace_packet(const int* valid, const double* us, const double* vs, Consume&& consume) const {
+    const Mat3 Rc = p_.camera_R();
+    const Vec3 tc = p_.camera_t();
+    RTCIntersectContext ctx;
+    rtcInitIntersectContext(&ctx);
+    ctx.flags = RTC_INTERSECT_CONTEXT_FLAG_COHERENT;
+    RTCRayHit16 rh;
+    Vec3 dirs[16];
+    make_primary_packet(s_, Rc, tc, us, vs, rh, dirs);
+    rtcIntersect16(valid, top_->scene(), &ctx, &rh);
+
+    HitRecord rec[16];
+    Vec3 xw[16], nw[16];
+    int hit[16];
+    for (int i = 0; i < 16; ++i) {
+        hit[i] = 0;
+        if (!valid[i] || rh.hit.geomID[i] == RTC_INVALID_GEOMETRY_ID) continue;
+        const unsigned m = rh.hit.instID[0][i];
+        const MeshBVH& mesh = top_->mesh(m);
+        const unsigned f = rh.hit.primID[i];
+        Vec3 n = mesh.face_normal(f);
+        const double len = length(n);
+        if (!(len > 0) || !std::isfinite(len)) continue;  // degenerate face: treated as a miss
+        n = (1.0 / len) * n;
+        const Vec3 x = mesh.point(f, rh.hit.u[i], rh.hit.v[i]);
+        const Mat3 R = p_.mesh_R(static_cast<int>(m));
+        const Vec3 pivot = ParamSet::load_vec(&s_.pivots[3 * m]);
+        Vec3 nwi = mul(R, n);
+        if (dot(nwi, dirs[i]) > 0) { n = -n; nwi = -nwi; }  // geometric normal faces the camera
+        const Vec3 xwi = mul(R, x - pivot) + pivot + p_.mesh_t(static_cast<int>(m));
+        const Projection pr = project(s_.intr, mul_t(Rc, xwi - tc), mul_t(Rc, nwi));
+        if (!pr.valid || !std::isfinite(pr.logJ)) continue;
+        rec[i].x_rest = x;
+        rec[i].n_rest = n;
+        rec[i].logJ0 = pr.logJ;
+        rec[i].mesh = static_cast<int32_t>(m);
+        rec[i].visible = 0;
+        xw[i] = xwi;
+        nw[i] = nwi;
+        hit[i] = -1;
+    }
+
+    for (int l = 0; l < p_.num_lights; ++l) {
+        const Vec3 lp = p_.light_p(l);
+        RTCRay16 sr;
+        alignas(64) int svalid[16];
+        bool any = false;
+        for (int i = 0; i < 16; ++i) {
+            svalid[i] = 0;
+            if (!hit[i]) continue;
+            const Vec3 d = lp - xw[i];
+            if (!(dot(nw[i], d) > 0)) continue;  // light behind the surface: no contribution, no ray
+            const Vec3 o = shadow_origin(s_, xw[i], nw[i]);
+            set_shadow_lane(sr, i, o, lp - o);
+            svalid[i] = -1;
+            any = true;
+        }
+        if (!any) continue;
+        RTCIntersectContext sctx;
+        rtcInitIntersectContext(&sctx);
+        rtcOccluded16(svalid, top_->scene(), &sctx, &sr);
+        for (int i = 0; i < 16; ++i)
+            if (svalid[i] && sr.tfar[i] >= 0) rec[i].visible |= (uint64_t{1} << l);
+    }
+    for (int i = 0; i < 16; ++i)
+        if (hit[i]) consume(rec[i]);
+}
+
+template <class Consume>
+void Integrator::trace_band(int band, Consume&& consume) const {
+    for_each_packet(band, [&](const int* valid, const double* us, const double* vs) {
+        trace_packet(valid, us, vs, consume);
+    });
+}
+
+template <class PacketFn>
+void Integrator::for_each_packet(int band, PacketFn&& fn) const {
+    const int b = band_px_;
+    const int x0 = -b, x1 = s_.intr.width + b;
+    const int y0 = -b + band * kBandRows;
+    const int y1 = std::min(y0 + kBandRows, s_.intr.height + b);
+    const uint64_t ext_w = static_cast<uint64_t>(x1 - x0);
+    alignas(64) int valid[16];
+    double us[16], vs[16];
+    uint64_t keys[16];
+    for (int by = y0; by < y1; by += kPacket) {
+        for (int bx = x0; bx < x1; bx += kPacket) {
+            for (int i = 0; i < 16; ++i) {
+                const int px = bx + i % kPacket, py = by + i / kPacket;
+                valid[i] = (px < x1 && py < y1) ? -1 : 0;
+                keys[i] = static_cast<uint64_t>(py + b) * ext_w + static_cast<uint64_t>(px + b);
+            }
+            for (int s = 0; s < s_.spp; ++s) {
+                for (int i = 0; i < 16; ++i) {
+                    double ox, oy;
+                    pixel_sample(s_.seed, keys[i], static_cast<uint32_t>(s), ox, oy);
+                    us[i] = bx + i % kPacket + ox;
+                    vs[i] = by + i / kPacket + oy;
+                }
+                fn(valid, us, vs);
+            }
+        }
+    }
+}
+
+std::vector<double> Integrator::image(const Poll& poll) const {
+    std::vector<double> img = background_image(s_);
+    const double w = 1.0 / s_.spp;
+    for_bands_two_phase(
+        [&](int band) {
+            trace_band(band, [&](const HitRecord& r) { splat_primal(evaluate_sample(r, s_, p_), s_, w, img.data()); });
+        },
+        poll);
+    return img;
+}
+
+std::vector<double> Integrator::tangent(const ParamSet& d, const Poll& poll) const {
+    std::vector<double> img(static_cast<size_t>(s_.intr.width) * s_.intr.height * 3, 0.0);
+    const double w = 1.0 / s_.spp;
+    for_bands_two_phase(
+        [&](int band) {
+            trace_band(band, [&](const HitRecord& r) {
+                splat_tangent(evaluate_sample(r, s_, p_), r, s_, p_, d, w, img.data());
+            });
+        },
+        poll);
+    return img;
+}
+
+ParamSet Integrator::gradient(const double* grad_image, const Poll& poll) const {
+    const int n = num_bands();
+    std::vector<ParamSet> partial(n, zeros_like(p_));
+    const double w = 1.0 / s_.spp;
+    parallel_for(
+        n, s_.threads,
+        [&](int band) {
+            trace_band(band, [&](const HitRecord& r) {
+                accumulate_gradient(evaluate_sample(r, s_, p_), r, s_, p_, w, grad_image, partial[band]);
+            });
+        },
+        poll);
+    ParamSet total = zeros_like(p_);
+    for (const ParamSet& g : partial) total.accumulate(g);  // fixed order: deterministic
+    return total;
+}
+
+std::vector<HitRecord> Integrator::records(const Poll& poll) const {
+    const int n = num_bands();
+    std::vector<std::vector<HitRecord>> per_band(n);
+    parallel_for(
+        n, s_.threads, [&](int band) { trace_band(band, [&](const HitRecord& r) { per_band[band].push_back(r); }); },
+        poll);
+    size_t total = 0;
+    for (const auto& v : per_band) total += v.size();
+    std::vector<HitRecord> out;
+    out.reserve(total);
+    for (const auto& v : per_band) out.insert(out.end(), v.begin(), v.end());
+    return out;
+}
+
+int64_t Integrator::rays_only(const Poll& poll) const {
+    // The rays of trace_packet, with shadow rays sent from the hit (org + t dir)
+    // where the face looks toward the light; nothing else.
+    const int n = num_bands();
+    std::vector<int64_t> counts(n, 0);
+    const Mat3 Rc = p_.camera_R();
+    const Vec3 tc = p_.camera_t();
+    parallel_for(
+        n, s_.threads,
+        [&](int band) {
+            RTCIntersectContext ctx;
+            rtcInitIntersectContext(&ctx);
+            ctx.flags = RTC_INTERSECT_CONTEXT_FLAG_COHERENT;
+            for_each_packet(band, [&](const int* valid, const double* us, const double* vs) {
+                RTCRayHit16 rh;
+                Vec3 dirs[16];
+                make_primary_packet(s_, Rc, tc, us, vs, rh, dirs);
+                for (int i = 0; i < 16; ++i) counts[band] += valid[i] ? 1 : 0;
+                rtcIntersect16(valid, top_->scene(), &ctx, &rh);
+                for (int l = 0; l < p_.num_lights; ++l) {
+                    RTCRay16 sr;
+                    alignas(64) int sv[16];
+                    for (int i = 0; i < 16; ++i) {
+                        sv[i] = 0;
+                        if (!valid[i] || rh.hit.geomID[i] == RTC_INVALID_GEOMETRY_ID) continue;
+                        const Vec3 x = tc + double(rh.ray.tfar[i]) * dirs[i];
+                        Vec3 ng = mul(p_.mesh_R(int(rh.hit.instID[0][i])),
+                                      Vec3{rh.hit.Ng_x[i], rh.hit.Ng_y[i], rh.hit.Ng_z[i]});
+                        if (dot(ng, dirs[i]) > 0) ng = -ng;
+                        if (!(dot(ng, p_.light_p(l) - x) > 0)) continue;
+                        const Vec3 o = shadow_origin(s_, x, (1.0 / length(ng)) * ng);
+                        set_shadow_lane(sr, i, o, p_.light_p(l) - o);
+                        sv[i] = -1;
+                        counts[band] += 1;
+                    }
+                    RTCIntersectContext sctx;
+                    rtcInitIntersectContext(&sctx);
+                    rtcOccluded16(sv, top_->scene(), &sctx, &sr);
+                }
+            });
+        },
+        poll);
+    int64_t total = 0;
+    for (int64_t c : counts) total += c;
+    return total;
+}
+
+std::vector<double> shade_image(const std::vector<HitRecord>& recs, const Settings& s, const ParamSet& p) {
+    std::vector<double> img = background_image(s);
+    const double w = 1.0 / s.spp;
+    for (const HitRecord& r : recs) splat_primal(evaluate_sample(r, s, p), s, w, img.data());
+    return img;
+}
+
+std::vector<double> shade_tangent(const std::vector<HitRecord>& recs, const Settings& s, const ParamSet& p,
+                                  const ParamSet& d) {
+    std::vector<double> img(static_cast<size_t>(s.intr.width) * s.intr.height * 3, 0.0);
+    const double w = 1.0 / s.spp;
+    for (const HitRecord& r : recs) splat_tangent(evaluate_sample(r, s, p), r, s, p, d, w, img.data());
+    return img;
+}
+
+ParamSet shade_gradient(const std::vector<HitRecord>& recs, const Settings& s, const ParamSet& p,
+                        const double* grad_image, const Poll& poll) {
+    const int n = static_cast<int>((recs.size() + kRecordChunk - 1) / kRecordChunk);
+    std::vector<ParamSet> partial(n, zeros_like(p));
+    const double w = 1.0 / s.spp;
+    parallel_for(
+        n, s.threads,
+        [&](int chunk) {
+            const size_t lo = static_cast<size_t>(chunk) * kRecordChunk;
+            const size_t hi = std::min(recs.size(), lo + kRecordChunk);
+            for (size_t i = lo; i < hi; ++i)
+                accumulate_gradient(evaluate_sample(recs[i], s, p), recs[i], s, p, w, grad_image, partial[chunk]);
+        },
+        poll);
+    ParamSet total = zeros_like(p);
+    for (const ParamSet& g : partial) total.accumulate(g);
+    return total;
+}
+
+}  // namespace tigd

@@ -1,0 +1,51 @@
+// The sample loop: generates the camera samples of every pixel (and of the
+// band outside the image the filter reaches), traces them with Embree in
+// packets of 16, and hands each hit to one of the three modes of
+// sample_eval.h. The backward re-traces the same samples (same seed, same
+// keys) instead of storing them, so memory does not grow with spp.
+#pragma once
+#include <memory>
+#include <vector>
+
+#include "embree_scene.h"
+#include "params.h"
+#include "parallel.h"
+
+namespace tigd {
+
+class Integrator {
+  public:
+    Integrator(const std::vector<std::shared_ptr<MeshBVH>>& meshes, const Settings& settings, const ParamSet& params);
+
+    std::vector<double> image(const Poll& poll) const;                            // H*W*3
+    std::vector<double> tangent(const ParamSet& direction, const Poll& poll) const;  // H*W*3
+    ParamSet gradient(const double* grad_image, const Poll& poll) const;
+    std::vector<HitRecord> records(const Poll& poll) const;
+    // Bare Embree cost: the same primary and shadow rays, no shading or splatting.
+    int64_t rays_only(const Poll& poll) const;
+
+  private:
+    template <class Consume>
+    void trace_band(int band, Consume&& consume) const;
+    template <class PacketFn>
+    void for_each_packet(int band, PacketFn&& fn) const;  // fn(valid, us, vs) per packet of 16 samples
+    template <class Consume>
+    void trace_packet(const int* valid, const double* us, const double* vs, Consume&& consume) const;
+    int num_bands() const;
+    // Runs f(band) over all bands; bands of one parity never write the same pixel.
+    void for_bands_two_phase(const std::function<void(int)>& f, const Poll& poll) const;
+
+    Settings s_;
+    ParamSet p_;
+    std::unique_ptr<TopLevel> top_;
+    int band_px_;  // pixels of margin outside the image
+};
+
+// shade(): the same three modes over stored records (see HitRecord).
+std::vector<double> shade_image(const std::vector<HitRecord>& recs, const Settings& s, const ParamSet& p);
+std::vector<double> shade_tangent(const std::vector<HitRecord>& recs, const Settings& s, const ParamSet& p,
+                                  const ParamSet& direction);
+ParamSet shade_gradient(const std::vector<HitRecord>& recs, const Settings& s, const ParamSet& p,
+                        const double* grad_image, const Poll& poll);
+
+}  // namespace tigd

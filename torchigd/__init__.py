@@ -1,0 +1,15 @@
+"""torchigd: differentiable rendering of triangle meshes in PyTorch, on Embree.
+
+Gradients with respect to object and camera poses come from the interior
+integral derivative: hit points move rigidly with their objects and the
+pixel filter, shading and area Jacobian are differentiated along that motion.
+"""
+from . import io
+from .camera import Camera
+from .params import axis_angle_to_matrix
+from .render import Samples, gradient_image, render, shade, trace
+from .scene import Mesh, PointLight
+
+__all__ = ["Camera", "Mesh", "PointLight", "Samples", "render", "trace", "shade", "gradient_image",
+           "axis_angle_to_matrix", "io"]
+__version__ = "0.1.0"

@@ -1,0 +1,255 @@
+"""render, trace, shade and gradient_image: the differentiable entry points.
+
+``render`` is ``shade(trace(...))`` in effect: the samples are traced at the
+current pose, and the image, its backward (reverse mode) and its jvp (forward
+mode) are the estimator R(t; t0) of METHOD.md section 3 and its exact
+derivatives. ``render`` re-traces the same samples (same seed) in the
+backward instead of storing them; ``trace`` stores them so that ``shade`` can
+evaluate R(t; t0) away from t0 (used by gradcheck).
+"""
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import torch
+
+from . import _checks
+from .camera import Camera
+from .params import F64, Resolved, resolve
+from .scene import as_light_list, as_mesh_list
+
+FILTERS = {"box": 0, "tent": 1, "gaussian": 2}
+
+
+def _tracer():
+    from . import _tracer as t
+
+    return t
+
+
+def _settings(meshes, camera, spp, seed, filter, background, threads):
+    if not isinstance(camera, Camera):
+        raise TypeError(f"cam: expected a torchigd.Camera, got {type(camera).__name__}")
+    spp = _checks.positive_int(spp, "spp")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed: expected a non-negative integer, got {seed!r}")
+    if not isinstance(filter, str) or filter not in FILTERS:
+        raise ValueError(f"filter: expected one of {sorted(FILTERS)}, got {filter!r}")
+    background = _checks.rgb(background, "background")
+    threads = 0 if threads is None else _checks.positive_int(threads, "threads")
+    scale = _scene_scale(meshes)
+    return _tracer().Settings(
+        width=camera.width, height=camera.height, fx=camera.fx, fy=camera.fy, cx=camera.cx, cy=camera.cy,
+        filter=FILTERS[filter], spp=spp, seed=int(seed) & (2**64 - 1), background=background,
+        pivots=np.stack([m.pivot for m in meshes]), light_rmin=1e-4 * scale, ray_eps=1e-5 * scale,
+        threads=threads,
+    )
+
+
+def _scene_scale(meshes) -> float:
+    """Largest bounding-box diagonal: sets the shadow-ray offset and the light-distance clamp."""
+    diag = max(float(np.linalg.norm(hi - lo)) for lo, hi in (m.bounds() for m in meshes))
+    return diag if diag > 0 else 1.0
+
+
+def _paramset(tensors):
+    R, t, albedo, light_pos, light_I, cam_R, cam_t = (x.detach().numpy() for x in tensors)
+    return _tracer().ParamSet(
+        meshes=R.shape[0], lights=light_pos.shape[0], R=R, t=t, albedo=albedo, light_pos=light_pos,
+        light_I=light_I, cam_R=cam_R, cam_t=cam_t,
+    )
+
+
+def _tangents(tangents, primals):
+    return tuple(torch.zeros_like(p) if d is None else d.to(F64) for d, p in zip(tangents, primals))
+
+
+class _Retrace:
+    """Samples traced at the evaluated pose, again for each call (render)."""
+
+    def __init__(self, bvhs, settings):
+        self.bvhs, self.settings = bvhs, settings
+
+    def image(self, p):
+        return _tracer().render_image(self.bvhs, self.settings, p)
+
+    def gradient(self, p, g):
+        return _tracer().render_gradient(self.bvhs, self.settings, p, g)
+
+    def tangent(self, p, d):
+        return _tracer().render_tangent(self.bvhs, self.settings, p, d)
+
+
+class _Stored:
+    """Samples traced once and attached to their meshes (shade)."""
+
+    def __init__(self, records, settings):
+        self.records, self.settings = records, settings
+
+    def image(self, p):
+        return _tracer().shade_image(self.records, self.settings, p)
+
+    def gradient(self, p, g):
+        return _tracer().shade_gradient(self.records, self.settings, p, g)
+
+    def tangent(self, p, d):
+        return _tracer().shade_tangent(self.records, self.settings, p, d)
+
+
+_GRAD_KEYS = ("R", "t", "albedo", "light_pos", "light_I", "cam_R", "cam_t")
+
+
+class _EstimatorFunction(torch.autograd.Function):
+    """The estimator as an autograd Function of the float64 scene tensors:
+    (R, t, albedo, light_pos, light_I, cam_R, cam_t) -> (H, W, 3) image."""
+
+    @staticmethod
+    def forward(ctx, samples, box_filter, *tensors):
+        ctx.samples = samples
+        ctx.box_filter = box_filter
+        ctx.save_for_backward(*tensors)
+        ctx.save_for_forward(*tensors)
+        return torch.from_numpy(samples.image(_paramset(tensors)))
+
+    @staticmethod
+    def backward(ctx, grad_image):
+        tensors = ctx.saved_tensors
+        _warn_box(ctx.box_filter)
+        g = np.ascontiguousarray(grad_image.detach().to(F64).cpu().numpy())
+        grads = ctx.samples.gradient(_paramset(tensors), g)
+        out = [torch.from_numpy(grads[k]) if need else None for k, need in zip(_GRAD_KEYS, ctx.needs_input_grad[2:])]
+        return (None, None, *out)
+
+    @staticmethod
+    def jvp(ctx, _samples, _box, *tangents):
+        tensors = ctx.saved_tensors
+        _warn_box(ctx.box_filter)
+        d = _paramset(_tangents(tangents, tensors))
+        return torch.from_numpy(ctx.samples.tangent(_paramset(tensors), d))
+
+
+_box_warned = False
+
+
+def _warn_box(is_box):
+    global _box_warned
+    if is_box and not _box_warned:
+        _box_warned = True
+        warnings.warn(
+            "filter='box' has zero derivative inside its support, so interior gradients miss the motion of "
+            "samples across pixel borders (silhouettes, sub-pixel motion); use filter='gaussian' or 'tent' "
+            "for gradients.",
+            stacklevel=3,
+        )
+
+
+def _finish(image: torch.Tensor, r: Resolved) -> torch.Tensor:
+    return image.to(device=r.device, dtype=r.dtype)
+
+
+def render(meshes, cam, params=None, *, lights=(), spp=16, seed=0, filter="gaussian", background=0.0,
+           threads=None) -> torch.Tensor:
+    """Renders ``meshes`` seen by ``cam``; differentiable with respect to ``params``.
+
+    Args:
+        meshes: a Mesh or trimesh.Trimesh, or a list of them.
+        cam: a Camera.
+        params: dict of tensors (see torchigd.params): "translation", "rotation", camera and light keys.
+        lights: PointLight or list of them.
+        spp: samples per pixel (more: less noise, linear cost).
+        seed: the same seed gives the same image and gradients, bit for bit, on any thread count.
+        filter: "gaussian" (default, sigma 0.5 px, radius 2), "tent" (radius 1) or "box" (1 pixel).
+        background: radiance of rays that hit nothing, scalar or RGB.
+        threads: worker threads (default: all cores).
+
+    Returns:
+        (H, W, 3) linear radiance, row 0 at the top, in the dtype and on the device of ``params``.
+    """
+    meshes = as_mesh_list(meshes)
+    lights = as_light_list(lights)
+    settings = _settings(meshes, cam, spp, seed, filter, background, threads)
+    r = resolve(params, meshes, lights, cam)
+    samples = _Retrace([m.bvh for m in meshes], settings)
+    image = _EstimatorFunction.apply(samples, filter == "box", *r.tensors())
+    return _finish(image, r)
+
+
+class Samples:
+    """Samples traced once at a pose t0 (``torchigd.trace``); ``shade``
+    evaluates the estimator R(t; t0) with them attached to their meshes."""
+
+    def __init__(self, records, settings, meshes, lights, camera, filter, spp):
+        self.records = records
+        self.spp = spp
+        self.settings = settings
+        self.meshes = meshes
+        self.lights = lights
+        self.camera = camera
+        self.filter = filter
+
+    def __len__(self):
+        return len(self.records)
+
+    def __repr__(self):
+        return f"Samples({len(self)} hits, {self.camera.width}x{self.camera.height}, spp={self.spp})"
+
+    @property
+    def hit_points(self) -> np.ndarray:
+        """(N, 3) rest-frame hit points of the recorded samples."""
+        return self.records.x_rest
+
+    @property
+    def hit_mesh(self) -> np.ndarray:
+        return self.records.mesh
+
+
+def trace(meshes, cam, params=None, *, lights=(), spp=16, seed=0, filter="gaussian", background=0.0,
+          threads=None) -> Samples:
+    """Traces the samples of a render once (no gradient) and keeps those that hit a mesh."""
+    meshes = as_mesh_list(meshes)
+    lights = as_light_list(lights)
+    settings = _settings(meshes, cam, spp, seed, filter, background, threads)
+    r = resolve(params, meshes, lights, cam)
+    records = _tracer().trace_records([m.bvh for m in meshes], settings, _paramset(r.tensors()))
+    return Samples(records, settings, meshes, lights, cam, filter, spp)
+
+
+def shade(samples: Samples, params=None) -> torch.Tensor:
+    """Evaluates the traced samples at ``params``: METHOD.md's R(t; t0).
+
+    At the traced params it equals ``render``; away from them the samples move
+    with their meshes (and the camera). Differentiable, including in float64,
+    so ``torch.autograd.gradcheck`` can check the backward exactly.
+    """
+    if not isinstance(samples, Samples):
+        raise TypeError(f"samples: expected the result of torchigd.trace, got {type(samples).__name__}")
+    r = resolve(params, samples.meshes, samples.lights, samples.camera)
+    stored = _Stored(samples.records, samples.settings)
+    image = _EstimatorFunction.apply(stored, samples.filter == "box", *r.tensors())
+    return _finish(image, r)
+
+
+def gradient_image(meshes, cam, params, wrt="translation", direction=None, **render_kwargs) -> torch.Tensor:
+    """dI/dp along ``direction`` (forward mode): an (H, W, 3) gradient image.
+
+    Args:
+        params: dict of tensors, as for render.
+        wrt: the params key to differentiate (it must be in ``params``).
+        direction: tangent of the same shape as ``params[wrt]`` (default: ones).
+        render_kwargs: lights, spp, seed, filter, background, threads.
+    """
+    import torch.autograd.forward_ad as fwAD
+
+    if not isinstance(params, dict) or wrt not in params:
+        raise ValueError(f"wrt: {wrt!r} must be a key of params (got keys {list(params or {})})")
+    primal = _checks.finite_tensor(params[wrt], f"params[{wrt!r}]")
+    tangent = torch.ones_like(primal) if direction is None else _checks.finite_tensor(direction, "direction")
+    if tangent.shape != primal.shape:
+        raise ValueError(f"direction: expected shape {tuple(primal.shape)} like params[{wrt!r}], got {tuple(tangent.shape)}")
+    with fwAD.dual_level():
+        dual = dict(params)
+        dual[wrt] = fwAD.make_dual(primal.detach(), tangent.to(primal.dtype))
+        image = render(meshes, cam, dual, **render_kwargs)
+        return fwAD.unpack_dual(image).tangent
