@@ -10,6 +10,7 @@
 
 #include "embree_scene.h"
 #include "integrator.h"
+#include "ray_query.h"
 
 namespace py = pybind11;
 using namespace tigd;
@@ -180,6 +181,31 @@ PYBIND11_MODULE(_tracer, m) {
     m.def("trace_rays_only", [=](std::vector<std::shared_ptr<MeshBVH>> meshes, const Settings& s, const ParamSet& p) {
         check_mesh_count(meshes, p);
         return run_released([&](const Poll& poll) { return Integrator(meshes, s, p).rays_only(poll); });
+    });
+    m.def("intersect", [](std::vector<std::shared_ptr<MeshBVH>> meshes, const ParamSet& p, DArray pivots,
+                          int threads, DArray origins, DArray directions) {
+        if (static_cast<int>(meshes.size()) != p.num_meshes) throw std::invalid_argument("params: mesh count mismatch");
+        const py::ssize_t n = origins.size() / 3;
+        const double* o = data_of(origins, 3 * n, "origins");
+        const double* d = data_of(directions, 3 * n, "directions");
+        const std::vector<double> piv(pivots.data(), pivots.data() + 3 * p.num_meshes);
+        data_of(pivots, 3 * p.num_meshes, "pivots");
+        RayHits hits = run_released([&](const Poll& poll) {
+            TopLevel top(meshes, p, piv);
+            return intersect_rays(top, o, d, n, threads, poll);
+        });
+        py::array_t<double> t(n);
+        py::array_t<int32_t> mesh(n), face(n);
+        std::copy(hits.t.begin(), hits.t.end(), t.mutable_data());
+        std::copy(hits.mesh.begin(), hits.mesh.end(), mesh.mutable_data());
+        std::copy(hits.face.begin(), hits.face.end(), face.mutable_data());
+        return py::make_tuple(t, mesh, face);
+    });
+    m.def("filter_profile", [](int kind, DArray s) {
+        const Filter f = Filter::make(kind);
+        py::array_t<double> w(s.size()), dw(s.size());
+        for (py::ssize_t i = 0; i < s.size(); ++i) f.eval(s.data()[i], w.mutable_data()[i], dw.mutable_data()[i]);
+        return py::make_tuple(w, dw, f.radius);
     });
     m.def("shade_image", [](const Records& r, const Settings& s, const ParamSet& p) {
         return to_image(run_released([&](const Poll&) { return shade_image(r.recs, s, p); }), s);

@@ -7,9 +7,10 @@ pixel filter, shading and area Jacobian are differentiated along that motion.
 from . import io
 from .camera import Camera
 from .params import axis_angle_to_matrix
+from .query import intersect
 from .render import Samples, gradient_image, render, shade, trace
 from .scene import Mesh, PointLight
 
 __all__ = ["Camera", "Mesh", "PointLight", "Samples", "render", "trace", "shade", "gradient_image",
-           "axis_angle_to_matrix", "io"]
+           "axis_angle_to_matrix", "intersect", "io"]
 __version__ = "0.1.0"
