@@ -27,8 +27,8 @@ struct Projection {
     bool valid = false;     // false when the point is not in front of the camera
     double u = 0, v = 0;    // image position, pixels
     double du[3], dv[3];    // rows of d(u, v) / d x_cam
-    double logJ = 0;        // log J_A = log(fx fy |n.x| / z^3)
-    Vec3 dlogJ_dx, dlogJ_dn;
+    Vec3 dlogJ_dx, dlogJ_dn;  // derivatives of log J_A, J_A = fx fy |n.x| / z^3
+    bool grazing = false;   // |cos| below kGrazingCos: J_A uses the clamped cosine
 };
 
 inline Projection project(const Intrinsics& k, const Vec3& xc, const Vec3& nc) {
@@ -44,18 +44,23 @@ inline Projection project(const Intrinsics& k, const Vec3& xc, const Vec3& nc) {
 
     const double nx = dot(nc, xc);
     const double r2 = dot(xc, xc);
-    const double qmin = kGrazingCos * std::sqrt(r2);
     const Vec3 dz{0, 0, -3.0 * iz};
-    if (std::fabs(nx) >= qmin) {
-        p.logJ = std::log(k.fx * k.fy * std::fabs(nx)) - 3.0 * std::log(z);
+    p.grazing = nx * nx < kGrazingCos * kGrazingCos * r2;
+    if (!p.grazing) {
         p.dlogJ_dx = (1.0 / nx) * nc + dz;
         p.dlogJ_dn = (1.0 / nx) * xc;
-    } else {  // clamped: J uses qmin = kGrazingCos |x|, independent of n
-        p.logJ = std::log(k.fx * k.fy * qmin) - 3.0 * std::log(z);
+    } else {  // clamped: J uses kGrazingCos |x| in place of |n.x|, independent of n
         p.dlogJ_dx = (1.0 / r2) * xc + dz;
         p.dlogJ_dn = Vec3{};
     }
     return p;
+}
+
+// log J_A at a projected point (only needed where the pose differs from the
+// traced one; at the traced pose J_A / J_A0 = 1 exactly).
+inline double log_area_jacobian(const Intrinsics& k, const Vec3& xc, const Vec3& nc, const Projection& p) {
+    const double q = p.grazing ? kGrazingCos * length(xc) : std::fabs(dot(nc, xc));
+    return std::log(k.fx * k.fy * q) - 3.0 * std::log(xc.z);
 }
 
 }  // namespace tigd

@@ -78,14 +78,10 @@ MeshBVH::~MeshBVH() {
     if (scene_) rtcReleaseScene(scene_);
 }
 
-Vec3 MeshBVH::point(uint32_t f, double b1, double b2) const {
+void MeshBVH::surface(uint32_t f, double b1, double b2, Vec3& point, Vec3& normal) const {
     const Vec3 a = vertex(faces_[3 * f]), b = vertex(faces_[3 * f + 1]), c = vertex(faces_[3 * f + 2]);
-    return (1.0 - b1 - b2) * a + b1 * b + b2 * c;
-}
-
-Vec3 MeshBVH::face_normal(uint32_t f) const {
-    const Vec3 a = vertex(faces_[3 * f]), b = vertex(faces_[3 * f + 1]), c = vertex(faces_[3 * f + 2]);
-    return cross(b - a, c - a);
+    point = (1.0 - b1 - b2) * a + b1 * b + b2 * c;
+    normal = cross(b - a, c - a);
 }
 
 TopLevel::TopLevel(const std::vector<std::shared_ptr<MeshBVH>>& meshes, const ParamSet& params,

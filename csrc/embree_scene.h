@@ -42,10 +42,9 @@ class MeshBVH {
 
     RTCScene scene() const { return scene_; }
     int64_t num_faces() const { return static_cast<int64_t>(faces_.size() / 3); }
-    // Rest-frame point at barycentrics (b1, b2) of face f.
-    Vec3 point(uint32_t f, double b1, double b2) const;
-    // Unnormalised rest-frame face normal (zero for a degenerate face).
-    Vec3 face_normal(uint32_t f) const;
+    // Rest-frame point at barycentrics (b1, b2) of face f, and the face's
+    // unnormalised normal (zero for a degenerate face).
+    void surface(uint32_t f, double b1, double b2, Vec3& point, Vec3& normal) const;
     const std::shared_ptr<Device>& device() const { return device_; }
 
   private:

@@ -68,6 +68,20 @@ struct FilterTaps {
         // pixel p has centre p + 0.5 and is reached when |p + 0.5 - u| < radius
         first = static_cast<int>(std::floor(u - 0.5 - f.radius)) + 1;
         count = 0;
+        if (f.kind == FilterKind::Gaussian) {
+            // consecutive taps differ by 1 px: exp(-a (s+1)^2) = exp(-a s^2) exp(-a (2 s + 1)),
+            // so two exp() per axis instead of one per tap (this loop is the hot path of splatting)
+            const double a = 1.0 / (2 * f.sigma * f.sigma), step = std::exp(-2 * a);
+            double s = first + 0.5 - u;
+            double e = std::exp(-a * s * s), c = std::exp(-a * (2 * s + 1));
+            for (; s < f.radius && count < kMax; s += 1.0, ++count) {
+                w[count] = s > -f.radius ? f.norm * (e - f.tail) : 0.0;
+                dw[count] = s > -f.radius ? f.norm * e * s * (2 * a) : 0.0;  // d/du of w(s), s = p + 0.5 - u
+                e *= c;
+                c *= step;
+            }
+            return;
+        }
         for (int p = first; p + 0.5 - u < f.radius && count < kMax; ++p, ++count) {
             double wi, dwi;
             f.eval(p + 0.5 - u, wi, dwi);

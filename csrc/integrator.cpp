@@ -9,7 +9,7 @@
 namespace tigd {
 
 namespace {
-constexpr int kBandRows = 8;   // >= 2 * filter reach + 1, so same-parity bands are disjoint
+constexpr int kBandRows = 8;   // rows of samples per task
 constexpr int kPacket = 4;     // 4x4 pixels per packet of 16 rays
 constexpr int kRecordChunk = 4096;
 
@@ -82,14 +82,36 @@ int Integrator::num_bands() const {
     return (rows + kBandRows - 1) / kBandRows;
 }
 
-void Integrator::for_bands_two_phase(const std::function<void(int)>& f, const Poll& poll) const {
-    const int n = num_bands();
-    for (int parity = 0; parity < 2; ++parity)
-        parallel_for((n - parity + 1) / 2, s_.threads, [&](int i) { f(2 * i + parity); }, poll);
+void Integrator::splat_bands(std::vector<double>& img, const std::function<void(int, const ImageView&)>& f,
+                             const Poll& poll) const {
+    // Each band splats into a private strip (its rows plus the filter's reach),
+    // then the strips are added in band order: no locks, no barrier between
+    // bands, and every pixel's sum has the same order on any thread count.
+    const int n = num_bands(), W = s_.intr.width, H = s_.intr.height;
+    std::vector<ImageView> strips(n);
+    std::vector<std::vector<double>> storage(n);
+    for (int k = 0; k < n; ++k) {
+        const int y0 = -band_px_ + k * kBandRows;
+        const int row0 = std::max(0, y0 - band_px_), row1 = std::min(H, y0 + kBandRows + band_px_);
+        strips[k] = ImageView{nullptr, W, row0, std::max(row0, row1)};
+    }
+    parallel_for(
+        n, s_.threads,
+        [&](int k) {
+            storage[k].assign(static_cast<size_t>(strips[k].row1 - strips[k].row0) * W * 3, 0.0);
+            strips[k].data = storage[k].data();
+            f(k, strips[k]);
+        },
+        poll);
+    for (int k = 0; k < n; ++k) {
+        double* dst = img.data() + static_cast<size_t>(strips[k].row0) * W * 3;
+        for (size_t i = 0; i < storage[k].size(); ++i) dst[i] += storage[k][i];
+    }
 }
 
-template <class Consume>
-void Integrator::trace_packet(const int* valid, const double* us, const double* vs, Consume&& consume) const {
+template <bool kStoreDensity, class Consume>
+void Integrator::trace_packet(const int* valid, const double* us, const double* vs, PacketScratch& scratch,
+                              Consume&& consume) const {
     const Mat3 Rc = p_.camera_R();
     const Vec3 tc = p_.camera_t();
     RTCIntersectContext ctx;
@@ -100,30 +122,36 @@ void Integrator::trace_packet(const int* valid, const double* us, const double* 
     make_primary_packet(s_, Rc, tc, us, vs, rh, dirs);
     rtcIntersect16(valid, top_->scene(), &ctx, &rh);
 
-    HitRecord rec[16];
-    Vec3 xw[16], nw[16];
-    int hit[16];
+    // per-band scratch (see trace_band): no per-packet zeroing of these arrays
+    HitRecord* rec = scratch.rec;
+    Vec3* xw = scratch.xw;
+    Vec3* nw = scratch.nw;
+    int* hit = scratch.hit;
     for (int i = 0; i < 16; ++i) {
         hit[i] = 0;
         if (!valid[i] || rh.hit.geomID[i] == RTC_INVALID_GEOMETRY_ID) continue;
         const unsigned m = rh.hit.instID[0][i];
         const MeshBVH& mesh = top_->mesh(m);
         const unsigned f = rh.hit.primID[i];
-        Vec3 n = mesh.face_normal(f);
+        Vec3 x, n;
+        mesh.surface(f, rh.hit.u[i], rh.hit.v[i], x, n);
         const double len = length(n);
         if (!(len > 0) || !std::isfinite(len)) continue;  // degenerate face: treated as a miss
         n = (1.0 / len) * n;
-        const Vec3 x = mesh.point(f, rh.hit.u[i], rh.hit.v[i]);
         const Mat3 R = p_.mesh_R(static_cast<int>(m));
         const Vec3 pivot = ParamSet::load_vec(&s_.pivots[3 * m]);
         Vec3 nwi = mul(R, n);
         if (dot(nwi, dirs[i]) > 0) { n = -n; nwi = -nwi; }  // geometric normal faces the camera
         const Vec3 xwi = mul(R, x - pivot) + pivot + p_.mesh_t(static_cast<int>(m));
-        const Projection pr = project(s_.intr, mul_t(Rc, xwi - tc), mul_t(Rc, nwi));
-        if (!pr.valid || !std::isfinite(pr.logJ)) continue;
+        if (kStoreDensity) {  // evaluate_sample checks the projection of the others
+            const Vec3 xc = mul_t(Rc, xwi - tc), nc = mul_t(Rc, nwi);
+            const Projection pr = project(s_.intr, xc, nc);
+            if (!pr.valid) continue;
+            rec[i].logJ0 = log_area_jacobian(s_.intr, xc, nc, pr);
+            if (!std::isfinite(rec[i].logJ0)) continue;
+        }
         rec[i].x_rest = x;
         rec[i].n_rest = n;
-        rec[i].logJ0 = pr.logJ;
         rec[i].mesh = static_cast<int32_t>(m);
         rec[i].visible = 0;
         xw[i] = xwi;
@@ -157,10 +185,11 @@ void Integrator::trace_packet(const int* valid, const double* us, const double* 
         if (hit[i]) consume(rec[i]);
 }
 
-template <class Consume>
+template <bool kStoreDensity, class Consume>
 void Integrator::trace_band(int band, Consume&& consume) const {
+    PacketScratch scratch;
     for_each_packet(band, [&](const int* valid, const double* us, const double* vs) {
-        trace_packet(valid, us, vs, consume);
+        trace_packet<kStoreDensity>(valid, us, vs, scratch, consume);
     });
 }
 
@@ -173,18 +202,18 @@ void Integrator::for_each_packet(int band, PacketFn&& fn) const {
     const uint64_t ext_w = static_cast<uint64_t>(x1 - x0);
     alignas(64) int valid[16];
     double us[16], vs[16];
-    uint64_t keys[16];
+    PixelShift shifts[16];
     for (int by = y0; by < y1; by += kPacket) {
         for (int bx = x0; bx < x1; bx += kPacket) {
             for (int i = 0; i < 16; ++i) {
                 const int px = bx + i % kPacket, py = by + i / kPacket;
                 valid[i] = (px < x1 && py < y1) ? -1 : 0;
-                keys[i] = static_cast<uint64_t>(py + b) * ext_w + static_cast<uint64_t>(px + b);
+                shifts[i] = pixel_shift(s_.seed, static_cast<uint64_t>(py + b) * ext_w + static_cast<uint64_t>(px + b));
             }
             for (int s = 0; s < s_.spp; ++s) {
                 for (int i = 0; i < 16; ++i) {
                     double ox, oy;
-                    pixel_sample(s_.seed, keys[i], static_cast<uint32_t>(s), ox, oy);
+                    pixel_sample(shifts[i], static_cast<uint32_t>(s), ox, oy);
                     us[i] = bx + i % kPacket + ox;
                     vs[i] = by + i / kPacket + oy;
                 }
@@ -197,9 +226,11 @@ void Integrator::for_each_packet(int band, PacketFn&& fn) const {
 std::vector<double> Integrator::image(const Poll& poll) const {
     std::vector<double> img = background_image(s_);
     const double w = 1.0 / s_.spp;
-    for_bands_two_phase(
-        [&](int band) {
-            trace_band(band, [&](const HitRecord& r) { splat_primal(evaluate_sample(r, s_, p_), s_, w, img.data()); });
+    splat_bands(
+        img,
+        [&](int band, const ImageView& strip) {
+            trace_band<false>(band,
+                              [&](const HitRecord& r) { splat_primal(evaluate_sample(r, s_, p_, true), s_, w, strip); });
         },
         poll);
     return img;
@@ -208,10 +239,11 @@ std::vector<double> Integrator::image(const Poll& poll) const {
 std::vector<double> Integrator::tangent(const ParamSet& d, const Poll& poll) const {
     std::vector<double> img(static_cast<size_t>(s_.intr.width) * s_.intr.height * 3, 0.0);
     const double w = 1.0 / s_.spp;
-    for_bands_two_phase(
-        [&](int band) {
-            trace_band(band, [&](const HitRecord& r) {
-                splat_tangent(evaluate_sample(r, s_, p_), r, s_, p_, d, w, img.data());
+    splat_bands(
+        img,
+        [&](int band, const ImageView& strip) {
+            trace_band<false>(band, [&](const HitRecord& r) {
+                splat_tangent(evaluate_sample(r, s_, p_, true), r, s_, p_, d, w, strip);
             });
         },
         poll);
@@ -225,8 +257,8 @@ ParamSet Integrator::gradient(const double* grad_image, const Poll& poll) const 
     parallel_for(
         n, s_.threads,
         [&](int band) {
-            trace_band(band, [&](const HitRecord& r) {
-                accumulate_gradient(evaluate_sample(r, s_, p_), r, s_, p_, w, grad_image, partial[band]);
+            trace_band<false>(band, [&](const HitRecord& r) {
+                accumulate_gradient(evaluate_sample(r, s_, p_, true), r, s_, p_, w, grad_image, partial[band]);
             });
         },
         poll);
@@ -239,7 +271,7 @@ std::vector<HitRecord> Integrator::records(const Poll& poll) const {
     const int n = num_bands();
     std::vector<std::vector<HitRecord>> per_band(n);
     parallel_for(
-        n, s_.threads, [&](int band) { trace_band(band, [&](const HitRecord& r) { per_band[band].push_back(r); }); },
+        n, s_.threads, [&](int band) { trace_band<true>(band, [&](const HitRecord& r) { per_band[band].push_back(r); }); },
         poll);
     size_t total = 0;
     for (const auto& v : per_band) total += v.size();
@@ -299,7 +331,8 @@ int64_t Integrator::rays_only(const Poll& poll) const {
 std::vector<double> shade_image(const std::vector<HitRecord>& recs, const Settings& s, const ParamSet& p) {
     std::vector<double> img = background_image(s);
     const double w = 1.0 / s.spp;
-    for (const HitRecord& r : recs) splat_primal(evaluate_sample(r, s, p), s, w, img.data());
+    const ImageView view{img.data(), s.intr.width, 0, s.intr.height};
+    for (const HitRecord& r : recs) splat_primal(evaluate_sample(r, s, p, false), s, w, view);
     return img;
 }
 
@@ -307,7 +340,8 @@ std::vector<double> shade_tangent(const std::vector<HitRecord>& recs, const Sett
                                   const ParamSet& d) {
     std::vector<double> img(static_cast<size_t>(s.intr.width) * s.intr.height * 3, 0.0);
     const double w = 1.0 / s.spp;
-    for (const HitRecord& r : recs) splat_tangent(evaluate_sample(r, s, p), r, s, p, d, w, img.data());
+    const ImageView view{img.data(), s.intr.width, 0, s.intr.height};
+    for (const HitRecord& r : recs) splat_tangent(evaluate_sample(r, s, p, false), r, s, p, d, w, view);
     return img;
 }
 
@@ -322,7 +356,7 @@ ParamSet shade_gradient(const std::vector<HitRecord>& recs, const Settings& s, c
             const size_t lo = static_cast<size_t>(chunk) * kRecordChunk;
             const size_t hi = std::min(recs.size(), lo + kRecordChunk);
             for (size_t i = lo; i < hi; ++i)
-                accumulate_gradient(evaluate_sample(recs[i], s, p), recs[i], s, p, w, grad_image, partial[chunk]);
+                accumulate_gradient(evaluate_sample(recs[i], s, p, false), recs[i], s, p, w, grad_image, partial[chunk]);
         },
         poll);
     ParamSet total = zeros_like(p);

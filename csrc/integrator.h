@@ -10,8 +10,16 @@
 #include "embree_scene.h"
 #include "params.h"
 #include "parallel.h"
+#include "sample_eval.h"
 
 namespace tigd {
+
+// Per-hit state of one packet between the primary and the shadow rays.
+struct PacketScratch {
+    HitRecord rec[16];
+    Vec3 xw[16], nw[16];
+    int hit[16];
+};
 
 class Integrator {
   public:
@@ -25,15 +33,18 @@ class Integrator {
     int64_t rays_only(const Poll& poll) const;
 
   private:
-    template <class Consume>
+    // kStoreDensity: also compute each hit's log J_A0 (only stored records need it)
+    template <bool kStoreDensity, class Consume>
     void trace_band(int band, Consume&& consume) const;
     template <class PacketFn>
     void for_each_packet(int band, PacketFn&& fn) const;  // fn(valid, us, vs) per packet of 16 samples
-    template <class Consume>
-    void trace_packet(const int* valid, const double* us, const double* vs, Consume&& consume) const;
+    template <bool kStoreDensity, class Consume>
+    void trace_packet(const int* valid, const double* us, const double* vs, PacketScratch& scratch,
+                      Consume&& consume) const;
     int num_bands() const;
-    // Runs f(band) over all bands; bands of one parity never write the same pixel.
-    void for_bands_two_phase(const std::function<void(int)>& f, const Poll& poll) const;
+    // Runs f(band, strip) over all bands in parallel and adds the strips into img.
+    void splat_bands(std::vector<double>& img, const std::function<void(int, const ImageView&)>& f,
+                     const Poll& poll) const;
 
     Settings s_;
     ParamSet p_;

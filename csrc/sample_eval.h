@@ -29,7 +29,9 @@ struct SampleEval {
     double L[3] = {0, 0, 0};
 };
 
-inline SampleEval evaluate_sample(const HitRecord& r, const Settings& s, const ParamSet& p) {
+// `at_trace_pose`: p is the pose the sample was traced at (render), so
+// J_A / J_A0 = 1 without computing either.
+inline SampleEval evaluate_sample(const HitRecord& r, const Settings& s, const ParamSet& p, bool at_trace_pose) {
     SampleEval e;
     const int m = r.mesh;
     const Vec3 pivot = ParamSet::load_vec(&s.pivots[3 * m]);
@@ -41,7 +43,7 @@ inline SampleEval evaluate_sample(const HitRecord& r, const Settings& s, const P
     e.nc = mul_t(Rc, e.nw);
     e.proj = project(s.intr, e.xc, e.nc);
     if (!e.proj.valid) return e;
-    e.jr = std::exp(e.proj.logJ - r.logJ0);
+    e.jr = at_trace_pose ? 1.0 : std::exp(log_area_jacobian(s.intr, e.xc, e.nc, e.proj) - r.logJ0);
     if (!std::isfinite(e.jr)) return e;
     e.valid = true;
     for (int l = 0; l < p.num_lights; ++l) {
@@ -58,27 +60,34 @@ struct Footprint {
     Footprint(const Filter& f, const Projection& p) { x.compute(f, p.u); y.compute(f, p.v); }
 };
 
-// Adds w * W_j * value_c to every pixel j of `img` (H x W x 3) the filter reaches.
-inline void splat_rgb(const Settings& s, const Footprint& fp, const double value[3], double* img) {
-    const int W = s.intr.width, H = s.intr.height;
+// Rows [row0, row1) of an RGB image of width `width` (a whole image, or the
+// private strip of one band of samples).
+struct ImageView {
+    double* data;
+    int width, row0, row1;
+    double* pixel(int row, int col) const { return data + 3 * (static_cast<size_t>(row - row0) * width + col); }
+};
+
+// Adds W_j * value_c to every pixel j of `img` the filter reaches.
+inline void splat_rgb(const Footprint& fp, const double value[3], const ImageView& img) {
     for (int iy = 0; iy < fp.y.count; ++iy) {
         const int row = fp.y.first + iy;
-        if (row < 0 || row >= H) continue;
+        if (row < img.row0 || row >= img.row1) continue;
         for (int ix = 0; ix < fp.x.count; ++ix) {
             const int col = fp.x.first + ix;
-            if (col < 0 || col >= W) continue;
+            if (col < 0 || col >= img.width) continue;
             const double wgt = fp.y.w[iy] * fp.x.w[ix];
-            double* px = img + 3 * (static_cast<size_t>(row) * W + col);
+            double* px = img.pixel(row, col);
             for (int c = 0; c < 3; ++c) px[c] += wgt * value[c];
         }
     }
 }
 
-inline void splat_primal(const SampleEval& e, const Settings& s, double weight, double* img) {
+inline void splat_primal(const SampleEval& e, const Settings& s, double weight, const ImageView& img) {
     if (!e.valid) return;
     double value[3];
     for (int c = 0; c < 3; ++c) value[c] = weight * e.jr * (e.L[c] - s.background[c]);
-    splat_rgb(s, Footprint(s.filter, e.proj), value, img);
+    splat_rgb(Footprint(s.filter, e.proj), value, img);
 }
 
 // Reverse mode: out += d/dparams of sum_j,c grad_img[j,c] * R_j,c for this sample.
@@ -157,7 +166,7 @@ inline void accumulate_gradient(const SampleEval& e, const HitRecord& r, const S
 
 // Forward mode: img += dR_j along the parameter tangent `d`.
 inline void splat_tangent(const SampleEval& e, const HitRecord& r, const Settings& s, const ParamSet& p,
-                          const ParamSet& d, double weight, double* img) {
+                          const ParamSet& d, double weight, const ImageView& img) {
     if (!e.valid) return;
     const int m = r.mesh;
     const Vec3 dxw = mul(d.mesh_R(m), e.y) + d.mesh_t(m);
@@ -182,17 +191,16 @@ inline void splat_tangent(const SampleEval& e, const HitRecord& r, const Setting
         }
     }
     const Footprint fp(s.filter, pr);
-    const int W = s.intr.width, H = s.intr.height;
     const double k = weight * e.jr;
     for (int iy = 0; iy < fp.y.count; ++iy) {
         const int row = fp.y.first + iy;
-        if (row < 0 || row >= H) continue;
+        if (row < img.row0 || row >= img.row1) continue;
         for (int ix = 0; ix < fp.x.count; ++ix) {
             const int col = fp.x.first + ix;
-            if (col < 0 || col >= W) continue;
+            if (col < 0 || col >= img.width) continue;
             const double w = fp.y.w[iy] * fp.x.w[ix];
             const double dw = fp.y.w[iy] * fp.x.dw[ix] * du + fp.y.dw[iy] * fp.x.w[ix] * dv;
-            double* px = img + 3 * (static_cast<size_t>(row) * W + col);
+            double* px = img.pixel(row, col);
             for (int c = 0; c < 3; ++c) {
                 const double lmb = e.L[c] - s.background[c];
                 px[c] += k * (dw * lmb + w * dL[c] + w * lmb * dlogJ);

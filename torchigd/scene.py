@@ -46,6 +46,7 @@ class Mesh:
         self.faces = f
         self.albedo = _checks.rgb(albedo, "albedo")
         self.pivot = self.vertices.mean(axis=0) if pivot is None else _checks.vec3(pivot, "pivot")
+        self._bounds = (self.vertices.min(axis=0), self.vertices.max(axis=0))
         self._bvh = None
         self._lock = threading.Lock()
 
@@ -76,7 +77,8 @@ class Mesh:
             return self._bvh
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.vertices.min(axis=0), self.vertices.max(axis=0)
+        """Rest-frame bounding box (min, max)."""
+        return self._bounds
 
     def __repr__(self):
         return f"Mesh(vertices={len(self.vertices)}, faces={len(self.faces)}, albedo={self.albedo.tolist()})"

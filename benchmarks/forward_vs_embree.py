@@ -1,0 +1,46 @@
+"""Forward render time as a ratio to the bare Embree cost of the same rays.
+
+The bare run traces exactly the primary rays of the render (same samples,
+same packets) and the shadow rays from their hits, with no shading or
+splatting, through the same extension in the same process. Goal: <= 1.5x.
+"""
+import argparse
+
+import torch
+
+import torchigd
+from torchigd import _tracer
+from torchigd.render import _paramset, _settings
+from torchigd.params import resolve
+
+from common import bunny_scene, interleaved_times
+
+
+def bare_embree(mesh, cam, lights, spp):
+    settings = _settings([mesh], cam, spp, 0, "gaussian", 0.0, None)
+    p = _paramset(resolve({}, [mesh], lights, cam).tensors())
+    return lambda: _tracer.trace_rays_only([mesh.bvh], settings, p)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--size", type=int, default=256)
+    ap.add_argument("--spp", type=int, default=16)
+    ap.add_argument("--repeat", type=int, default=20)
+    args = ap.parse_args()
+    mesh, cam, lights = bunny_scene(args.size)
+    bare = bare_embree(mesh, cam, lights, args.spp)
+    rays = bare()
+    t = interleaved_times({
+        "bare": bare,
+        "fwd": lambda: torchigd.render(mesh, cam, {"translation": torch.zeros(3)}, lights=lights, spp=args.spp),
+    }, args.repeat)
+    t_bare, t_fwd = t["bare"], t["fwd"]
+    print(f"bunny {args.size}x{args.size}, {args.spp} spp, 1 light: {rays / 1e6:.2f} M rays (primary + shadow)")
+    print(f"bare Embree     {t_bare * 1e3:8.1f} ms   {rays / t_bare / 1e6:6.1f} Mrays/s")
+    print(f"torchigd render {t_fwd * 1e3:8.1f} ms   ratio {t_fwd / t_bare:.2f}x (goal <= 1.5x)")
+    return t_fwd / t_bare
+
+
+if __name__ == "__main__":
+    main()
