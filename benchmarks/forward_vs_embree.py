@@ -10,7 +10,7 @@ import torch
 
 import torchigd
 from torchigd import _tracer
-from torchigd.render import _paramset, _settings
+from torchigd.rendering import _paramset, _settings
 from torchigd.params import resolve
 
 from common import bunny_scene, interleaved_times

@@ -112,7 +112,7 @@ PYBIND11_MODULE(_tracer, m) {
     py::class_<Settings>(m, "Settings")
         .def(py::init([](int width, int height, double fx, double fy, double cx, double cy, int filter, int spp,
                          uint64_t seed, DArray background, DArray pivots, double light_rmin, double ray_eps,
-                         int threads) {
+                         double grazing_cos, int threads) {
                  Settings s;
                  s.intr = Intrinsics{width, height, fx, fy, cx, cy};
                  s.filter = Filter::make(filter);
@@ -122,12 +122,13 @@ PYBIND11_MODULE(_tracer, m) {
                  s.pivots.assign(pivots.data(), pivots.data() + pivots.size());
                  s.light_rmin = light_rmin;
                  s.ray_eps = ray_eps;
+                 s.grazing_cos = grazing_cos;
                  s.threads = threads;
                  return s;
              }),
              py::arg("width"), py::arg("height"), py::arg("fx"), py::arg("fy"), py::arg("cx"), py::arg("cy"),
              py::arg("filter"), py::arg("spp"), py::arg("seed"), py::arg("background"), py::arg("pivots"),
-             py::arg("light_rmin"), py::arg("ray_eps"), py::arg("threads"))
+             py::arg("light_rmin"), py::arg("ray_eps"), py::arg("grazing_cos"), py::arg("threads"))
         .def_property_readonly("band", [](const Settings& s) { return s.filter.band(); });
 
     py::class_<ParamSet>(m, "ParamSet")
@@ -156,22 +157,34 @@ PYBIND11_MODULE(_tracer, m) {
         return data_of(a, static_cast<py::ssize_t>(s.intr.width) * s.intr.height * 3, "grad_image");
     };
 
-    m.def("render_image", [=](std::vector<std::shared_ptr<MeshBVH>> meshes, const Settings& s, const ParamSet& p) {
+    py::class_<SampleCache, std::shared_ptr<SampleCache>>(m, "SampleCache")
+        .def_property_readonly("bytes", &SampleCache::bytes);
+
+    // cache_bytes > 0: also return a SampleCache of the hits (up to that many bytes) for the backward
+    m.def("render_image", [=](std::vector<std::shared_ptr<MeshBVH>> meshes, const Settings& s, const ParamSet& p,
+                              size_t cache_bytes) {
         check_mesh_count(meshes, p);
-        return to_image(run_released([&](const Poll& poll) { return Integrator(meshes, s, p).image(poll); }), s);
-    });
+        std::shared_ptr<SampleCache> cache;
+        auto img = run_released([&](const Poll& poll) {
+            Integrator integrator(meshes, s, p);
+            if (cache_bytes > 0) cache = std::make_shared<SampleCache>(integrator.num_bands(), cache_bytes);
+            return integrator.image(poll, cache.get());
+        });
+        return py::make_tuple(to_image(img, s), cache);
+    }, py::arg("meshes"), py::arg("settings"), py::arg("params"), py::arg("cache_bytes") = 0);
     m.def("render_tangent", [=](std::vector<std::shared_ptr<MeshBVH>> meshes, const Settings& s, const ParamSet& p,
-                                const ParamSet& d) {
+                                const ParamSet& d, std::shared_ptr<SampleCache> cache) {
         check_mesh_count(meshes, p);
-        return to_image(run_released([&](const Poll& poll) { return Integrator(meshes, s, p).tangent(d, poll); }), s);
-    });
+        return to_image(
+            run_released([&](const Poll& poll) { return Integrator(meshes, s, p).tangent(d, poll, cache.get()); }), s);
+    }, py::arg("meshes"), py::arg("settings"), py::arg("params"), py::arg("direction"), py::arg("cache") = nullptr);
     m.def("render_gradient", [=](std::vector<std::shared_ptr<MeshBVH>> meshes, const Settings& s, const ParamSet& p,
-                                 DArray grad_image) {
+                                 DArray grad_image, std::shared_ptr<SampleCache> cache) {
         check_mesh_count(meshes, p);
         const double* g = check_image(grad_image, s);
-        return params_to_dict(
-            run_released([&](const Poll& poll) { return Integrator(meshes, s, p).gradient(g, poll); }));
-    });
+        return params_to_dict(run_released(
+            [&](const Poll& poll) { return Integrator(meshes, s, p).gradient(g, poll, cache.get()); }));
+    }, py::arg("meshes"), py::arg("settings"), py::arg("params"), py::arg("grad_image"), py::arg("cache") = nullptr);
     m.def("trace_records", [=](std::vector<std::shared_ptr<MeshBVH>> meshes, const Settings& s, const ParamSet& p) {
         check_mesh_count(meshes, p);
         Records r;
@@ -206,6 +219,12 @@ PYBIND11_MODULE(_tracer, m) {
         py::array_t<double> w(s.size()), dw(s.size());
         for (py::ssize_t i = 0; i < s.size(); ++i) f.eval(s.data()[i], w.mutable_data()[i], dw.mutable_data()[i]);
         return py::make_tuple(w, dw, f.radius);
+    });
+    m.def("point_light_term", [](DArray x, DArray n, DArray light, double rmin) {
+        const LightTerm t = point_light_term(ParamSet::load_vec(data_of(x, 3, "x")), ParamSet::load_vec(data_of(n, 3, "n")),
+                                             ParamSet::load_vec(data_of(light, 3, "light")), rmin);
+        return py::make_tuple(t.g, std::vector<double>{t.dg_dx.x, t.dg_dx.y, t.dg_dx.z},
+                              std::vector<double>{t.dg_dn.x, t.dg_dn.y, t.dg_dn.z});
     });
     m.def("shade_image", [](const Records& r, const Settings& s, const ParamSet& p) {
         return to_image(run_released([&](const Poll&) { return shade_image(r.recs, s, p); }), s);

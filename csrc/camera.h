@@ -18,20 +18,18 @@ inline Vec3 camera_ray_dir(const Intrinsics& k, double u, double v) {
     return {(u - k.cx) / k.fx, (v - k.cy) / k.fy, 1.0};
 }
 
-// |cos| between view ray and surface below which the area Jacobian is
-// clamped: its log-derivative grows like 1/cos at grazing angles. The bias
-// this causes is on the order of kGrazingCos relative (see README).
-constexpr double kGrazingCos = 1e-3;
-
 struct Projection {
     bool valid = false;     // false when the point is not in front of the camera
     double u = 0, v = 0;    // image position, pixels
     double du[3], dv[3];    // rows of d(u, v) / d x_cam
     Vec3 dlogJ_dx, dlogJ_dn;  // derivatives of log J_A, J_A = fx fy |n.x| / z^3
-    bool grazing = false;   // |cos| below kGrazingCos: J_A uses the clamped cosine
+    bool grazing = false;   // |cos| below the clamp: J_A uses the clamped cosine
 };
 
-inline Projection project(const Intrinsics& k, const Vec3& xc, const Vec3& nc) {
+// `grazing_cos`: |cos| between view ray and surface below which J_A is
+// clamped; its log-derivative grows like 1/cos at grazing angles (the bias
+// is measured in tests/test_extremes.py and documented in the README).
+inline Projection project(const Intrinsics& k, const Vec3& xc, const Vec3& nc, double grazing_cos) {
     Projection p;
     const double z = xc.z;
     if (!(z > 0)) return p;
@@ -45,11 +43,11 @@ inline Projection project(const Intrinsics& k, const Vec3& xc, const Vec3& nc) {
     const double nx = dot(nc, xc);
     const double r2 = dot(xc, xc);
     const Vec3 dz{0, 0, -3.0 * iz};
-    p.grazing = nx * nx < kGrazingCos * kGrazingCos * r2;
+    p.grazing = nx * nx < grazing_cos * grazing_cos * r2;
     if (!p.grazing) {
         p.dlogJ_dx = (1.0 / nx) * nc + dz;
         p.dlogJ_dn = (1.0 / nx) * xc;
-    } else {  // clamped: J uses kGrazingCos |x| in place of |n.x|, independent of n
+    } else {  // clamped: J uses grazing_cos |x| in place of |n.x|, independent of n
         p.dlogJ_dx = (1.0 / r2) * xc + dz;
         p.dlogJ_dn = Vec3{};
     }
@@ -58,8 +56,9 @@ inline Projection project(const Intrinsics& k, const Vec3& xc, const Vec3& nc) {
 
 // log J_A at a projected point (only needed where the pose differs from the
 // traced one; at the traced pose J_A / J_A0 = 1 exactly).
-inline double log_area_jacobian(const Intrinsics& k, const Vec3& xc, const Vec3& nc, const Projection& p) {
-    const double q = p.grazing ? kGrazingCos * length(xc) : std::fabs(dot(nc, xc));
+inline double log_area_jacobian(const Intrinsics& k, const Vec3& xc, const Vec3& nc, const Projection& p,
+                                double grazing_cos) {
+    const double q = p.grazing ? grazing_cos * length(xc) : std::fabs(dot(nc, xc));
     return std::log(k.fx * k.fy * q) - 3.0 * std::log(xc.z);
 }
 

@@ -145,9 +145,9 @@ void Integrator::trace_packet(const int* valid, const double* us, const double* 
         const Vec3 xwi = mul(R, x - pivot) + pivot + p_.mesh_t(static_cast<int>(m));
         if (kStoreDensity) {  // evaluate_sample checks the projection of the others
             const Vec3 xc = mul_t(Rc, xwi - tc), nc = mul_t(Rc, nwi);
-            const Projection pr = project(s_.intr, xc, nc);
+            const Projection pr = project(s_.intr, xc, nc, s_.grazing_cos);
             if (!pr.valid) continue;
-            rec[i].logJ0 = log_area_jacobian(s_.intr, xc, nc, pr);
+            rec[i].logJ0 = log_area_jacobian(s_.intr, xc, nc, pr, s_.grazing_cos);
             if (!std::isfinite(rec[i].logJ0)) continue;
         }
         rec[i].x_rest = x;
@@ -223,26 +223,48 @@ void Integrator::for_each_packet(int band, PacketFn&& fn) const {
     }
 }
 
-std::vector<double> Integrator::image(const Poll& poll) const {
+template <class Consume>
+void Integrator::band_hits(int band, const SampleCache* cache, Consume&& consume) const {
+    if (cache && cache->has(band)) {
+        cache->band(band).for_each(consume);
+    } else {
+        trace_band<false>(band, consume);
+    }
+}
+
+std::vector<double> Integrator::image(const Poll& poll, SampleCache* keep) const {
     std::vector<double> img = background_image(s_);
     const double w = 1.0 / s_.spp;
     splat_bands(
         img,
         [&](int band, const ImageView& strip) {
-            trace_band<false>(band,
-                              [&](const HitRecord& r) { splat_primal(evaluate_sample(r, s_, p_, true), s_, w, strip); });
+            HitList hits;
+            bool keeping = keep != nullptr;
+            trace_band<false>(band, [&](const HitRecord& r) {
+                if (keeping && hits.needs_block()) {
+                    if (HitRecord* block = keep->take_block()) {
+                        hits.add_block(block);
+                    } else {  // budget spent: this band will be re-traced
+                        keep->give_back(hits);
+                        keeping = false;
+                    }
+                }
+                if (keeping) hits.push_back(r);
+                splat_primal(evaluate_sample(r, s_, p_, true), s_, w, strip);
+            });
+            if (keeping) keep->keep(band, std::move(hits));
         },
         poll);
     return img;
 }
 
-std::vector<double> Integrator::tangent(const ParamSet& d, const Poll& poll) const {
+std::vector<double> Integrator::tangent(const ParamSet& d, const Poll& poll, const SampleCache* cache) const {
     std::vector<double> img(static_cast<size_t>(s_.intr.width) * s_.intr.height * 3, 0.0);
     const double w = 1.0 / s_.spp;
     splat_bands(
         img,
         [&](int band, const ImageView& strip) {
-            trace_band<false>(band, [&](const HitRecord& r) {
+            band_hits(band, cache, [&](const HitRecord& r) {
                 splat_tangent(evaluate_sample(r, s_, p_, true), r, s_, p_, d, w, strip);
             });
         },
@@ -250,14 +272,14 @@ std::vector<double> Integrator::tangent(const ParamSet& d, const Poll& poll) con
     return img;
 }
 
-ParamSet Integrator::gradient(const double* grad_image, const Poll& poll) const {
+ParamSet Integrator::gradient(const double* grad_image, const Poll& poll, const SampleCache* cache) const {
     const int n = num_bands();
     std::vector<ParamSet> partial(n, zeros_like(p_));
     const double w = 1.0 / s_.spp;
     parallel_for(
         n, s_.threads,
         [&](int band) {
-            trace_band<false>(band, [&](const HitRecord& r) {
+            band_hits(band, cache, [&](const HitRecord& r) {
                 accumulate_gradient(evaluate_sample(r, s_, p_, true), r, s_, p_, w, grad_image, partial[band]);
             });
         },

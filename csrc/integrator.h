@@ -10,6 +10,7 @@
 #include "embree_scene.h"
 #include "params.h"
 #include "parallel.h"
+#include "sample_cache.h"
 #include "sample_eval.h"
 
 namespace tigd {
@@ -25,9 +26,12 @@ class Integrator {
   public:
     Integrator(const std::vector<std::shared_ptr<MeshBVH>>& meshes, const Settings& settings, const ParamSet& params);
 
-    std::vector<double> image(const Poll& poll) const;                            // H*W*3
-    std::vector<double> tangent(const ParamSet& direction, const Poll& poll) const;  // H*W*3
-    ParamSet gradient(const double* grad_image, const Poll& poll) const;
+    int num_bands() const;
+    // H*W*3 image; with `keep`, the hits are also offered to it for a later backward.
+    std::vector<double> image(const Poll& poll, SampleCache* keep = nullptr) const;
+    // With `cache`, bands it holds are not traced again.
+    std::vector<double> tangent(const ParamSet& direction, const Poll& poll, const SampleCache* cache = nullptr) const;
+    ParamSet gradient(const double* grad_image, const Poll& poll, const SampleCache* cache = nullptr) const;
     std::vector<HitRecord> records(const Poll& poll) const;
     // Bare Embree cost: the same primary and shadow rays, no shading or splatting.
     int64_t rays_only(const Poll& poll) const;
@@ -41,7 +45,9 @@ class Integrator {
     template <bool kStoreDensity, class Consume>
     void trace_packet(const int* valid, const double* us, const double* vs, PacketScratch& scratch,
                       Consume&& consume) const;
-    int num_bands() const;
+    // Calls consume(hit) for the hits of a band: from the cache when it holds them.
+    template <class Consume>
+    void band_hits(int band, const SampleCache* cache, Consume&& consume) const;
     // Runs f(band, strip) over all bands in parallel and adds the strips into img.
     void splat_bands(std::vector<double>& img, const std::function<void(int, const ImageView&)>& f,
                      const Poll& poll) const;

@@ -64,6 +64,7 @@ struct Settings {
     double background[3] = {0, 0, 0};
     std::vector<double> pivots;  // M*3, not differentiated
     double light_rmin = 1e-6;    // lower bound of the light distance (shading.h)
+    double grazing_cos = 1e-3;   // clamp of the area Jacobian's cosine (camera.h)
     double ray_eps = 1e-6;       // shadow-ray offset along the normal
     int threads = 0;             // 0: all cores
 };

@@ -41,9 +41,9 @@ inline SampleEval evaluate_sample(const HitRecord& r, const Settings& s, const P
     const Mat3 Rc = p.camera_R();
     e.xc = mul_t(Rc, e.xw - p.camera_t());
     e.nc = mul_t(Rc, e.nw);
-    e.proj = project(s.intr, e.xc, e.nc);
+    e.proj = project(s.intr, e.xc, e.nc, s.grazing_cos);
     if (!e.proj.valid) return e;
-    e.jr = at_trace_pose ? 1.0 : std::exp(log_area_jacobian(s.intr, e.xc, e.nc, e.proj) - r.logJ0);
+    e.jr = at_trace_pose ? 1.0 : std::exp(log_area_jacobian(s.intr, e.xc, e.nc, e.proj, s.grazing_cos) - r.logJ0);
     if (!std::isfinite(e.jr)) return e;
     e.valid = true;
     for (int l = 0; l < p.num_lights; ++l) {

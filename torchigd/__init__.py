@@ -8,7 +8,7 @@ from . import io
 from .camera import Camera
 from .params import axis_angle_to_matrix
 from .query import intersect
-from .render import Samples, gradient_image, render, shade, trace
+from .rendering import Samples, gradient_image, render, shade, trace
 from .scene import Mesh, PointLight
 
 __all__ = ["Camera", "Mesh", "PointLight", "Samples", "render", "trace", "shade", "gradient_image",

@@ -6,7 +6,7 @@ import numpy as np
 from . import _checks
 from .camera import Camera
 from .params import resolve
-from .render import _paramset
+from .rendering import _paramset
 from .scene import as_mesh_list
 
 

@@ -22,6 +22,15 @@ from .scene import as_light_list, as_mesh_list
 
 FILTERS = {"box": 0, "tent": 1, "gaussian": 2}
 
+# Numerical guards (README, "Limits and guarantees"); module constants so that
+# tests can measure their bias.
+GRAZING_COS = 1e-3      # |cos| of the view angle below which the area Jacobian is clamped
+LIGHT_RMIN_REL = 1e-4   # light distance clamp, relative to the scene's size
+RAY_EPS_REL = 1e-5      # shadow-ray offset, relative to the scene's size
+# A render that may be differentiated keeps its hits for the backward/jvp up
+# to this budget; bands beyond it are re-traced. Memory stays bounded at any spp.
+SAMPLE_CACHE_MB = 128
+
 
 def _tracer():
     from . import _tracer as t
@@ -43,8 +52,8 @@ def _settings(meshes, camera, spp, seed, filter, background, threads):
     return _tracer().Settings(
         width=camera.width, height=camera.height, fx=camera.fx, fy=camera.fy, cx=camera.cx, cy=camera.cy,
         filter=FILTERS[filter], spp=spp, seed=int(seed) & (2**64 - 1), background=background,
-        pivots=np.stack([m.pivot for m in meshes]), light_rmin=1e-4 * scale, ray_eps=1e-5 * scale,
-        threads=threads,
+        pivots=np.stack([m.pivot for m in meshes]), light_rmin=LIGHT_RMIN_REL * scale, ray_eps=RAY_EPS_REL * scale,
+        grazing_cos=GRAZING_COS, threads=threads,
     )
 
 
@@ -67,19 +76,24 @@ def _tangents(tangents, primals):
 
 
 class _Retrace:
-    """Samples traced at the evaluated pose, again for each call (render)."""
+    """Samples traced at the evaluated pose (render). The forward keeps its
+    hits (up to SAMPLE_CACHE_MB) when a backward or jvp may follow; the rest
+    are re-traced with the same seed."""
 
     def __init__(self, bvhs, settings):
         self.bvhs, self.settings = bvhs, settings
+        self.cache = None
 
-    def image(self, p):
-        return _tracer().render_image(self.bvhs, self.settings, p)
+    def image(self, p, keep=False):
+        budget = int(SAMPLE_CACHE_MB * 2**20) if keep else 0
+        img, self.cache = _tracer().render_image(self.bvhs, self.settings, p, budget)
+        return img
 
     def gradient(self, p, g):
-        return _tracer().render_gradient(self.bvhs, self.settings, p, g)
+        return _tracer().render_gradient(self.bvhs, self.settings, p, g, self.cache)
 
     def tangent(self, p, d):
-        return _tracer().render_tangent(self.bvhs, self.settings, p, d)
+        return _tracer().render_tangent(self.bvhs, self.settings, p, d, self.cache)
 
 
 class _Stored:
@@ -88,7 +102,7 @@ class _Stored:
     def __init__(self, records, settings):
         self.records, self.settings = records, settings
 
-    def image(self, p):
+    def image(self, p, keep=False):
         return _tracer().shade_image(self.records, self.settings, p)
 
     def gradient(self, p, g):
@@ -111,7 +125,8 @@ class _EstimatorFunction(torch.autograd.Function):
         ctx.box_filter = box_filter
         ctx.save_for_backward(*tensors)
         ctx.save_for_forward(*tensors)
-        return torch.from_numpy(samples.image(_paramset(tensors)))
+        may_differentiate = any(ctx.needs_input_grad[2:]) or _forward_ad_active()
+        return torch.from_numpy(samples.image(_paramset(tensors), keep=may_differentiate))
 
     @staticmethod
     def backward(ctx, grad_image):
@@ -128,6 +143,12 @@ class _EstimatorFunction(torch.autograd.Function):
         _warn_box(ctx.box_filter)
         d = _paramset(_tangents(tangents, tensors))
         return torch.from_numpy(ctx.samples.tangent(_paramset(tensors), d))
+
+
+def _forward_ad_active() -> bool:
+    import torch.autograd.forward_ad as fwAD
+
+    return getattr(fwAD, "_current_level", 0) >= 0
 
 
 _box_warned = False

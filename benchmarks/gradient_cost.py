@@ -1,0 +1,121 @@
+"""Cost and accuracy of the interior gradients on the bunny.
+
+1. forward+backward time as a ratio to the forward alone (goal <= 2x);
+2. the speed-accuracy trade: for spp 1, 4, 16, 64, 256, the forward+backward
+   time and the error of the gradient against a finite-difference reference:
+   the scalar loss gradient d(sum w*I)/dt (RMS relative error over seeds) and
+   the gradient image dI/dt_y (relative L1, raw and 3x3-smoothed).
+
+Prints a table, writes benchmarks/results_gradients.md and
+benchmarks/spp_tradeoff.png.
+"""
+import argparse
+import os
+
+import numpy as np
+import torch
+
+import torchigd
+from torchigd.finite_differences import box3, image_fd, rel_l1, scalar_fd
+
+from common import HERE, bunny_scene, interleaved_times, markdown_table
+
+F64 = torch.float64
+
+
+def smooth_weight(size):
+    yy, xx = np.mgrid[0:size, 0:size] / size
+    return torch.tensor(np.stack([np.sin(3 * xx + 1) * np.cos(2 * yy), np.cos(2 * xx), yy], -1))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--size", type=int, default=256)
+    ap.add_argument("--ref-spp", type=int, default=1024)
+    ap.add_argument("--seeds", type=int, default=4)
+    ap.add_argument("--quick", action="store_true", help="smaller reference, for a smoke run")
+    args = ap.parse_args()
+    if args.quick:
+        args.size, args.ref_spp, args.seeds = 64, 256, 2
+    mesh, cam, lights = bunny_scene(args.size)
+    lo, hi = mesh.bounds()
+    distance = 2.2 * float(np.linalg.norm(hi - lo))
+    h = 0.5 * distance / cam.fx  # half a pixel of image motion
+    w = smooth_weight(args.size)
+    up = torch.tensor([0.0, 1.0, 0.0], dtype=F64)
+
+    def fwd(spp):
+        return lambda: torchigd.render(mesh, cam, {"translation": torch.zeros(3, dtype=F64)}, lights=lights, spp=spp)
+
+    def fwd_bwd(spp, seed=0):
+        def run():
+            t = torch.zeros(3, dtype=F64, requires_grad=True)
+            (torchigd.render(mesh, cam, {"translation": t}, lights=lights, spp=spp, seed=seed) * w).sum().backward()
+            return float(t.grad[1])
+        return run
+
+    t16 = interleaved_times({"fwd": fwd(16), "fwd+bwd": fwd_bwd(16)}, repeat=10)
+    ratio = t16["fwd+bwd"] / t16["fwd"]
+    print(f"bunny {args.size}x{args.size}, 16 spp: forward {t16['fwd'] * 1e3:.1f} ms, forward+backward "
+          f"{t16['fwd+bwd'] * 1e3:.1f} ms, ratio {ratio:.2f}x (goal <= 2x)")
+
+    print(f"finite-difference reference: {args.ref_spp} spp, {args.seeds} seeds, step {h:.3g} (half a pixel)")
+    ref_scalar = scalar_fd(mesh, cam, lights, "translation", up, h, w, spp=args.ref_spp, seeds=range(100, 100 + args.seeds))
+    ref_value = ref_scalar.mean()
+    ref_image = image_fd(mesh, cam, lights, "translation", up, h, spp=args.ref_spp, seeds=range(2))
+
+    rows, curve = [], []
+    for spp in (1, 4, 16, 64, 256):
+        t = interleaved_times({"fb": fwd_bwd(spp)}, repeat=3 if spp >= 64 else 5)["fb"]
+        grads = np.array([fwd_bwd(spp, seed)() for seed in range(args.seeds)])
+        scalar_err = float(np.sqrt(np.mean((grads - ref_value) ** 2)) / abs(ref_value))
+        gi = torchigd.gradient_image(mesh, cam, {"translation": torch.zeros(3, dtype=F64)}, direction=up,
+                                     lights=lights, spp=spp).numpy()
+        img_err, img_err_s = rel_l1(gi, ref_image), rel_l1(box3(gi), box3(ref_image))
+        rows.append([spp, f"{t * 1e3:.1f}", f"{scalar_err:.4f}", f"{img_err:.3f}", f"{img_err_s:.3f}"])
+        curve.append((spp, t, scalar_err, img_err_s))
+        print(f"  spp {spp:4d}: {t * 1e3:8.1f} ms  loss-gradient error {scalar_err:.4f}  "
+              f"image error {img_err:.3f} (smoothed {img_err_s:.3f})")
+    ref_noise = float(ref_scalar.std(ddof=1) / np.sqrt(len(ref_scalar)) / abs(ref_value))
+    header = ["spp", "fwd+bwd ms", "loss-gradient rel. error (RMS)", "gradient image rel. L1", "3x3-smoothed"]
+    md = "\n".join([
+        f"# Interior gradients: cost and accuracy (bunny {args.size}x{args.size}, 1 light, Gaussian filter)",
+        "",
+        f"Forward {t16['fwd'] * 1e3:.1f} ms, forward+backward {t16['fwd+bwd'] * 1e3:.1f} ms at 16 spp: "
+        f"**{ratio:.2f}x** the forward (goal <= 2x).",
+        "",
+        f"Reference: central finite differences, {args.ref_spp} spp, step half a pixel; its own relative "
+        f"standard error {ref_noise:.4f}. The loss is sum(w * I) with a smooth weight image w; motion: +y.",
+        "",
+        markdown_table(header, rows),
+        "",
+        "The bunny's ears and body occlude each other: those occlusion boundaries are not interior, "
+        "so part of the remaining image error at high spp is the missing boundary term, not noise.",
+    ])
+    with open(os.path.join(HERE, "results_gradients.md"), "w") as f:
+        f.write(md + "\n")
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        c = np.array(curve)
+        fig, ax = plt.subplots(1, 2, figsize=(9, 3.6))
+        ax[0].loglog(c[:, 0], c[:, 1] * 1e3, "o-")
+        ax[0].set(xlabel="samples per pixel", ylabel="forward+backward (ms)", title="cost")
+        ax[1].loglog(c[:, 1] * 1e3, c[:, 2], "o-", label="loss gradient (RMS rel.)")
+        ax[1].loglog(c[:, 1] * 1e3, c[:, 3], "s-", label="gradient image (rel. L1, 3x3)")
+        for spp, t, e, _ in curve:
+            ax[1].annotate(str(int(spp)), (t * 1e3, e), textcoords="offset points", xytext=(4, 4), fontsize=8)
+        ax[1].set(xlabel="forward+backward (ms)", ylabel="error vs finite differences", title="speed vs accuracy")
+        ax[1].legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(os.path.join(HERE, "spp_tradeoff.png"), dpi=110)
+    except ImportError:
+        print("matplotlib not installed: no plot")
+    print(md)
+
+
+if __name__ == "__main__":
+    main()

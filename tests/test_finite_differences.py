@@ -1,0 +1,76 @@
+"""The interior gradients against finite differences of independent renders
+(the true image derivative), on black backgrounds where the interior term is
+the whole derivative (METHOD.md section 4)."""
+import numpy as np
+import pytest
+import torch
+
+import torchigd
+
+from conftest import bunny_view, smooth_weight, sphere_view
+from torchigd.finite_differences import F64, agree, box3, image_fd, pixel_world_size, rel_l1, scalar_fd, scalar_grad
+
+AXES = {"x (across)": [1.0, 0, 0], "y (across)": [0, 1.0, 0], "z (toward camera)": [0, 0, 1.0]}
+
+
+def _step(cam, axis_name, distance, size):
+    """About half a pixel of image motion: across the view directly, toward the camera via the silhouette."""
+    px = pixel_world_size(cam, distance)
+    if axis_name.startswith("z"):
+        return 0.5 * px * distance / (size / 2)  # silhouette radius `size/2` grows by d/z per unit
+    return 0.5 * px
+
+
+@pytest.mark.parametrize("axis", list(AXES))
+def test_sphere_scalar_loss(sphere, axis):
+    cam, lights = sphere_view(48)
+    w = smooth_weight(48, 48, seed=1)
+    d = torch.tensor(AXES[axis], dtype=F64)
+    grads = scalar_grad(sphere, cam, lights, "translation", d, w, spp=32, seeds=range(4))
+    fds = scalar_fd(sphere, cam, lights, "translation", d, _step(cam, axis, 4.0, 2.0), w, spp=128, seeds=range(100, 103))
+    ok, diff, se = agree(grads, fds)
+    print(f"sphere {axis}: interior {grads.mean():.4f} +- {grads.std() / 2:.4f}, FD {fds.mean():.4f}")
+    assert ok, (grads, fds, diff, se)
+
+
+@pytest.mark.parametrize("axis", list(AXES))
+def test_bunny_scalar_loss(bunny, axis):
+    cam, lights = bunny_view(bunny, 48)
+    lo, hi = bunny.bounds()
+    size = float(np.linalg.norm(hi - lo))
+    w = smooth_weight(48, 48, seed=2)
+    d = torch.tensor(AXES[axis], dtype=F64)
+    grads = scalar_grad(bunny, cam, lights, "translation", d, w, spp=32, seeds=range(4))
+    fds = scalar_fd(bunny, cam, lights, "translation", d, _step(cam, axis, 2.2 * size, size), w, spp=128,
+                    seeds=range(100, 103))
+    ok, diff, se = agree(grads, fds)
+    print(f"bunny {axis}: interior {grads.mean():.4f} +- {grads.std() / 2:.4f}, FD {fds.mean():.4f}")
+    assert ok, (grads, fds, diff, se)
+
+
+@pytest.mark.parametrize("axis", ["x (across)", "z (toward camera)"])
+def test_sphere_gradient_image(sphere, axis):
+    size = 48
+    cam, lights = sphere_view(size)
+    d = torch.tensor(AXES[axis], dtype=F64)
+    g = torchigd.gradient_image(sphere, cam, {"translation": torch.zeros(3, dtype=F64)}, direction=d, lights=lights,
+                                spp=256).numpy()
+    fd = image_fd(sphere, cam, lights, "translation", d, _step(cam, axis, 4.0, 2.0), spp=1024, seeds=range(2))
+    err = rel_l1(box3(g), box3(fd))
+    print(f"sphere gradient image {axis}: relative L1 {err:.3f} (3x3 smoothed), {rel_l1(g, fd):.3f} raw")
+    assert err < 0.15
+
+
+def test_bunny_gradient_image_figure(bunny):
+    """Printed, not asserted tightly: the bunny's self-occlusion is a boundary
+    the interior term does not see (issue: boundary corrections)."""
+    cam, lights = bunny_view(bunny, 48)
+    lo, hi = bunny.bounds()
+    size = float(np.linalg.norm(hi - lo))
+    d = torch.tensor([0, 1.0, 0], dtype=F64)
+    g = torchigd.gradient_image(bunny, cam, {"translation": torch.zeros(3, dtype=F64)}, direction=d, lights=lights,
+                                spp=256).numpy()
+    fd = image_fd(bunny, cam, lights, "translation", d, _step(cam, "y", 2.2 * size, size), spp=1024, seeds=range(2))
+    err = rel_l1(box3(g), box3(fd))
+    print(f"bunny gradient image (moving up): relative L1 {err:.3f} after 3x3 smoothing")
+    assert np.isfinite(err) and err < 0.5

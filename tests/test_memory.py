@@ -1,0 +1,47 @@
+"""Memory does not grow with spp: a render keeps at most SAMPLE_CACHE_MB of
+its hits for the backward and re-traces the rest (same seed, same samples)."""
+import subprocess
+import sys
+import textwrap
+
+import torch
+
+import torchigd
+import torchigd.rendering as rendering
+
+SCRIPT = textwrap.dedent("""
+    import resource, sys, torch, trimesh, torchigd
+    s = trimesh.creation.icosphere(subdivisions=4)
+    mesh = torchigd.Mesh(s.vertices, s.faces)
+    cam = torchigd.Camera.look_at(eye=(0, 0, 4), target=(0, 0, 0), fov=40, width=96, height=96)
+    t = torch.zeros(3, requires_grad=True)
+    img = torchigd.render(mesh, cam, {"translation": t}, lights=[torchigd.PointLight((2, 3, 4), 30.0)],
+                          spp=int(sys.argv[1]))
+    img.sum().backward()
+    print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
+""")
+
+
+def _peak_mb(spp):
+    out = subprocess.run([sys.executable, "-c", SCRIPT, str(spp)], capture_output=True, text=True, check=True)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+def test_peak_memory_bounded_whatever_the_spp():
+    low, high, higher = _peak_mb(4), _peak_mb(1024), _peak_mb(4096)
+    # at 4096 spp the sphere's hits would take ~1 GB as records; 1024 spp already fills the cache budget
+    assert high - low < rendering.SAMPLE_CACHE_MB + 40, (low, high)
+    assert abs(higher - high) < 40, (high, higher)
+
+
+def test_cached_and_retraced_backward_agree_bit_for_bit(sphere, monkeypatch):
+    cam = torchigd.Camera.look_at(eye=(0, 0, 4), target=(0, 0, 0), fov=40, width=40, height=40)
+    lights = [torchigd.PointLight((2, 3, 4), 30.0)]
+    grads = []
+    for budget_mb in (0, 0.05, 1024):  # nothing kept, some bands kept, all kept
+        monkeypatch.setattr(rendering, "SAMPLE_CACHE_MB", budget_mb)
+        t = torch.zeros(3, dtype=torch.float64, requires_grad=True)
+        img = torchigd.render(sphere, cam, {"translation": t}, lights=lights, spp=8)
+        (img * img).sum().backward()
+        grads.append(t.grad.clone())
+    assert torch.equal(grads[0], grads[1]) and torch.equal(grads[0], grads[2])
