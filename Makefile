@@ -7,7 +7,7 @@ setup:
 	bash scripts/setup.sh
 
 demo: setup
-	$(PY) examples/render_bunny.py
+	$(PY) examples/pose_fit.py
 
 test: setup
 	$(PY) -m pytest -q

@@ -6,8 +6,10 @@
    the scalar loss gradient d(sum w*I)/dt (RMS relative error over seeds) and
    the gradient image dI/dt_y (relative L1, raw and 3x3-smoothed).
 
-Prints a table, writes benchmarks/results_gradients.md and
-benchmarks/spp_tradeoff.png.
+On the bunny (self-occlusion and self-shadowing: the interior term is biased
+there) and on a convex ellipsoid lit from the camera (the interior term is the
+whole derivative). Prints the tables, writes benchmarks/results_gradients.md
+and benchmarks/spp_tradeoff_{bunny,ellipsoid}.png.
 """
 import argparse
 import os
@@ -28,6 +30,16 @@ def smooth_weight(size):
     return torch.tensor(np.stack([np.sin(3 * xx + 1) * np.cos(2 * yy), np.cos(2 * xx), yy], -1))
 
 
+def ellipsoid_scene(size):
+    """Convex: nothing occludes anything, so the interior term is the whole derivative."""
+    import trimesh
+
+    s = trimesh.creation.icosphere(subdivisions=5)
+    mesh = torchigd.Mesh(s.vertices * np.array([0.8, 1.0, 0.6]), s.faces)
+    cam = torchigd.Camera.look_at(eye=(0, 0, 4.4), target=(0, 0, 0), fov=30, width=size, height=size)
+    return mesh, cam, [torchigd.PointLight((0.0, 0.0, 4.4), 30.0)], 4.4
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--size", type=int, default=256)
@@ -37,9 +49,22 @@ def main():
     args = ap.parse_args()
     if args.quick:
         args.size, args.ref_spp, args.seeds = 64, 256, 2
-    mesh, cam, lights = bunny_scene(args.size)
-    lo, hi = mesh.bounds()
-    distance = 2.2 * float(np.linalg.norm(hi - lo))
+    sections = []
+    for name in ("bunny", "ellipsoid"):
+        sections.append(run_scene(name, args))
+    md = "\n\n".join(sections)
+    with open(os.path.join(HERE, "results_gradients.md"), "w") as f:
+        f.write(md + "\n")
+    print(md)
+
+
+def run_scene(name, args):
+    if name == "bunny":
+        mesh, cam, lights = bunny_scene(args.size)
+        lo, hi = mesh.bounds()
+        distance = 2.2 * float(np.linalg.norm(hi - lo))
+    else:
+        mesh, cam, lights, distance = ellipsoid_scene(args.size)
     h = 0.5 * distance / cam.fx  # half a pixel of image motion
     w = smooth_weight(args.size)
     up = torch.tensor([0.0, 1.0, 0.0], dtype=F64)
@@ -56,7 +81,7 @@ def main():
 
     t16 = interleaved_times({"fwd": fwd(16), "fwd+bwd": fwd_bwd(16)}, repeat=10)
     ratio = t16["fwd+bwd"] / t16["fwd"]
-    print(f"bunny {args.size}x{args.size}, 16 spp: forward {t16['fwd'] * 1e3:.1f} ms, forward+backward "
+    print(f"{name} {args.size}x{args.size}, 16 spp: forward {t16['fwd'] * 1e3:.1f} ms, forward+backward "
           f"{t16['fwd+bwd'] * 1e3:.1f} ms, ratio {ratio:.2f}x (goal <= 2x)")
 
     print(f"finite-difference reference: {args.ref_spp} spp, {args.seeds} seeds, step {h:.3g} (half a pixel)")
@@ -78,8 +103,13 @@ def main():
               f"image error {img_err:.3f} (smoothed {img_err_s:.3f})")
     ref_noise = float(ref_scalar.std(ddof=1) / np.sqrt(len(ref_scalar)) / abs(ref_value))
     header = ["spp", "fwd+bwd ms", "loss-gradient rel. error (RMS)", "gradient image rel. L1", "3x3-smoothed"]
+    note = ("The bunny's ears and body occlude each other and shadow each other: those boundaries are not "
+            "interior, so the loss-gradient error levels off at high spp (the bias of the missing boundary "
+            "terms), while the noise part keeps falling." if name == "bunny" else
+            "Convex and lit from the camera: no occlusion or shadow boundary is visible, the interior term is "
+            "the whole derivative and the error falls with spp down to the reference's own noise.")
     md = "\n".join([
-        f"# Interior gradients: cost and accuracy (bunny {args.size}x{args.size}, 1 light, Gaussian filter)",
+        f"## {name} {args.size}x{args.size}, 1 light, Gaussian filter",
         "",
         f"Forward {t16['fwd'] * 1e3:.1f} ms, forward+backward {t16['fwd+bwd'] * 1e3:.1f} ms at 16 spp: "
         f"**{ratio:.2f}x** the forward (goal <= 2x).",
@@ -89,11 +119,8 @@ def main():
         "",
         markdown_table(header, rows),
         "",
-        "The bunny's ears and body occlude each other: those occlusion boundaries are not interior, "
-        "so part of the remaining image error at high spp is the missing boundary term, not noise.",
+        note,
     ])
-    with open(os.path.join(HERE, "results_gradients.md"), "w") as f:
-        f.write(md + "\n")
     try:
         import matplotlib
 
@@ -110,11 +137,13 @@ def main():
             ax[1].annotate(str(int(spp)), (t * 1e3, e), textcoords="offset points", xytext=(4, 4), fontsize=8)
         ax[1].set(xlabel="forward+backward (ms)", ylabel="error vs finite differences", title="speed vs accuracy")
         ax[1].legend(fontsize=8)
+        fig.suptitle(name)
         fig.tight_layout()
-        fig.savefig(os.path.join(HERE, "spp_tradeoff.png"), dpi=110)
+        fig.savefig(os.path.join(HERE, f"spp_tradeoff_{name}.png"), dpi=110)
+        plt.close(fig)
     except ImportError:
         print("matplotlib not installed: no plot")
-    print(md)
+    return md
 
 
 if __name__ == "__main__":

@@ -14,6 +14,11 @@ albedo                 (3,) or (M, 3)             replaces each mesh's albedo
 light_intensity        (L,) or (L, 3)             replaces each light's intensity
 light_position         (3,) one light, or (L, 3)  replaces each light's position
 =====================  =========================  ===========================================
+
+Batches: a leading dimension B on any of them, ``(B, 3)`` / ``(B, M, 3)`` /
+``(B, L)`` ..., renders B images ``(B, H, W, 3)`` in one call; every batched
+key must have the same B. A shape that reads as unbatched is unbatched: with
+one mesh, ``(1, 3)`` is the mesh's translation, not a batch of one.
 """
 from __future__ import annotations
 
@@ -83,7 +88,17 @@ def _per_item(value: torch.Tensor, key: str, count: int, what: str, allow_scalar
     raise ValueError(f"params[{key!r}]: expected shape {shapes} for {count} {what}, got {tuple(value.shape)}")
 
 
-def resolve(params, meshes, lights, camera) -> Resolved:
+def _unbatched_shapes(key: str, M: int, L: int) -> list:
+    if key in MESH_KEYS:
+        return [(M, 3)] + ([(3,)] if M == 1 else [])
+    if key in CAMERA_KEYS:
+        return [(3,)]
+    if key == "light_position":
+        return [(L, 3)] + ([(3,)] if L == 1 else [])
+    return [(L, 3), (L,)] + ([(), (3,)] if L == 1 else [])  # light_intensity
+
+
+def _checked(params) -> dict:
     if params is None:
         params = {}
     if not isinstance(params, dict):
@@ -91,7 +106,31 @@ def resolve(params, meshes, lights, camera) -> Resolved:
     unknown = sorted(set(params) - set(KEYS))
     if unknown:
         raise ValueError(f"params: unknown key(s) {unknown}; known keys are {list(KEYS)}")
-    values = {k: _checks.finite_tensor(v, f"params[{k!r}]") for k, v in params.items()}
+    return {k: _checks.finite_tensor(v, f"params[{k!r}]") for k, v in params.items()}
+
+
+def split_batch(params, num_meshes: int, num_lights: int):
+    """(B, [params of each batch element]) for batched params, (None, [params]) otherwise."""
+    values = _checked(params)
+    sizes = {}
+    for k, v in values.items():
+        shapes = _unbatched_shapes(k, num_meshes, num_lights)
+        if tuple(v.shape) not in shapes and v.dim() >= 1 and tuple(v.shape[1:]) in shapes:
+            sizes[k] = v.shape[0]
+    if not sizes:
+        return None, [values]
+    B = next(iter(sizes.values()))
+    for k, b in sizes.items():
+        if b != B:
+            raise ValueError(f"params[{k!r}]: batch size {b} differs from the batch size {B} of "
+                             f"params[{next(iter(sizes))!r}]")
+    if B == 0:
+        raise ValueError(f"params[{next(iter(sizes))!r}]: empty batch")
+    return B, [{k: (v[b] if k in sizes else v) for k, v in values.items()} for b in range(B)]
+
+
+def resolve(params, meshes, lights, camera) -> Resolved:
+    values = _checked(params)
     dtype = next((v.dtype for v in values.values()), torch.get_default_dtype())
     device = next((v.device for v in values.values()), torch.device("cpu"))
     for k, v in values.items():
@@ -101,24 +140,24 @@ def resolve(params, meshes, lights, camera) -> Resolved:
 
     M, L = len(meshes), len(lights)
     if "translation" in cpu:
-        t = _per_item(cpu["translation"], "translation", M, "meshes")
+        t = _per_item(cpu["translation"], "translation", M, "mesh(es)")
     else:
         t = torch.zeros(M, 3, dtype=F64)
     if "rotation" in cpu:
-        R = axis_angle_to_matrix(_per_item(cpu["rotation"], "rotation", M, "meshes"))
+        R = axis_angle_to_matrix(_per_item(cpu["rotation"], "rotation", M, "mesh(es)"))
     else:
         R = torch.eye(3, dtype=F64).repeat(M, 1, 1)
     if "albedo" in cpu:
-        albedo = _per_item(cpu["albedo"], "albedo", M, "meshes")
+        albedo = _per_item(cpu["albedo"], "albedo", M, "mesh(es)")
     else:
         albedo = torch.as_tensor(np.stack([m.albedo for m in meshes]), dtype=F64)
 
     if "light_position" in cpu:
-        light_pos = _per_item(cpu["light_position"], "light_position", L, "lights")
+        light_pos = _per_item(cpu["light_position"], "light_position", L, "light(s)")
     else:
         light_pos = torch.as_tensor(np.array([l.position for l in lights]).reshape(L, 3), dtype=F64)
     if "light_intensity" in cpu:
-        light_I = _per_item(cpu["light_intensity"], "light_intensity", L, "lights", allow_scalar_rows=True)
+        light_I = _per_item(cpu["light_intensity"], "light_intensity", L, "light(s)", allow_scalar_rows=True)
         if bool((light_I.detach() < 0).any()):
             raise ValueError("params['light_intensity']: must be non-negative")
     else:

@@ -17,7 +17,7 @@ import torch
 
 from . import _checks
 from .camera import Camera
-from .params import F64, Resolved, resolve
+from .params import F64, Resolved, resolve, split_batch
 from .scene import as_light_list, as_mesh_list
 
 FILTERS = {"box": 0, "tent": 1, "gaussian": 2}
@@ -186,15 +186,28 @@ def render(meshes, cam, params=None, *, lights=(), spp=16, seed=0, filter="gauss
         threads: worker threads (default: all cores).
 
     Returns:
-        (H, W, 3) linear radiance, row 0 at the top, in the dtype and on the device of ``params``.
+        (H, W, 3) linear radiance, row 0 at the top, in the dtype and on the device of ``params``;
+        (B, H, W, 3) for batched params (every element with the same seed: common random numbers).
     """
     meshes = as_mesh_list(meshes)
     lights = as_light_list(lights)
     settings = _settings(meshes, cam, spp, seed, filter, background, threads)
-    r = resolve(params, meshes, lights, cam)
-    samples = _Retrace([m.bvh for m in meshes], settings)
-    image = _EstimatorFunction.apply(samples, filter == "box", *r.tensors())
-    return _finish(image, r)
+    bvhs = [m.bvh for m in meshes]
+
+    def one(p):
+        r = resolve(p, meshes, lights, cam)
+        return _finish(_EstimatorFunction.apply(_Retrace(bvhs, settings), filter == "box", *r.tensors()), r)
+
+    return _over_batch(one, params, meshes, lights)
+
+
+def _over_batch(one, params, meshes, lights):
+    """one(params) for unbatched params; stacked over the batch otherwise. The
+    meshes' BVHs are shared and each element uses all cores."""
+    B, items = split_batch(params, len(meshes), len(lights))
+    if B is None:
+        return one(items[0])
+    return torch.stack([one(p) for p in items])
 
 
 class Samples:
@@ -232,6 +245,8 @@ def trace(meshes, cam, params=None, *, lights=(), spp=16, seed=0, filter="gaussi
     meshes = as_mesh_list(meshes)
     lights = as_light_list(lights)
     settings = _settings(meshes, cam, spp, seed, filter, background, threads)
+    if split_batch(params, len(meshes), len(lights))[0] is not None:
+        raise ValueError("params: trace takes unbatched params (trace each batch element on its own)")
     r = resolve(params, meshes, lights, cam)
     records = _tracer().trace_records([m.bvh for m in meshes], settings, _paramset(r.tensors()))
     return Samples(records, settings, meshes, lights, cam, filter, spp)
@@ -246,10 +261,13 @@ def shade(samples: Samples, params=None) -> torch.Tensor:
     """
     if not isinstance(samples, Samples):
         raise TypeError(f"samples: expected the result of torchigd.trace, got {type(samples).__name__}")
-    r = resolve(params, samples.meshes, samples.lights, samples.camera)
     stored = _Stored(samples.records, samples.settings)
-    image = _EstimatorFunction.apply(stored, samples.filter == "box", *r.tensors())
-    return _finish(image, r)
+
+    def one(p):
+        r = resolve(p, samples.meshes, samples.lights, samples.camera)
+        return _finish(_EstimatorFunction.apply(stored, samples.filter == "box", *r.tensors()), r)
+
+    return _over_batch(one, params, samples.meshes, samples.lights)
 
 
 def gradient_image(meshes, cam, params, wrt="translation", direction=None, **render_kwargs) -> torch.Tensor:

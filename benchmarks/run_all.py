@@ -1,0 +1,12 @@
+"""Runs every benchmark in this folder, one after the other (make bench)."""
+import os
+import subprocess
+import sys
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+SCRIPTS = ["forward_vs_embree.py", "gradient_cost.py"]
+
+if __name__ == "__main__":
+    for script in SCRIPTS:
+        print(f"\n=== {script}", flush=True)
+        subprocess.run([sys.executable, os.path.join(HERE, script), *sys.argv[1:]], check=True, cwd=HERE)

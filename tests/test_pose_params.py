@@ -1,0 +1,176 @@
+"""Rotation, camera, albedo and light parameters; batches."""
+import math
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+from torch.autograd import gradcheck
+
+import torchigd
+from torchigd.finite_differences import agree, scalar_fd, scalar_grad
+
+from conftest import smooth_weight
+
+F64 = torch.float64
+
+
+@pytest.fixture(scope="module")
+def ellipsoid():
+    """Convex (no self-occlusion) and without rotational symmetry."""
+    s = trimesh.creation.icosphere(subdivisions=4)
+    return torchigd.Mesh(s.vertices * np.array([1.0, 0.6, 0.4]), s.faces, albedo=(0.9, 0.7, 0.5))
+
+
+def _view(size):
+    cam = torchigd.Camera.look_at(eye=(0.3, 0.5, 3.5), target=(0, 0, 0), fov=45, width=size, height=size)
+    return cam, [torchigd.PointLight((2, 3, 4), 30.0), torchigd.PointLight((-3, 1, 2), (5.0, 10.0, 15.0))]
+
+
+PARAMS = {
+    "translation": torch.tensor([0.02, -0.03, 0.01], dtype=F64),
+    "rotation": torch.tensor([0.3, -0.2, 0.5], dtype=F64),
+    "camera_translation": torch.tensor([0.05, 0.02, -0.1], dtype=F64),
+    "camera_rotation": torch.tensor([0.01, -0.03, 0.02], dtype=F64),
+    "albedo": torch.tensor([0.6, 0.5, 0.4], dtype=F64),
+    "light_intensity": torch.tensor([[30.0, 25.0, 20.0], [5.0, 10.0, 15.0]], dtype=F64),
+    "light_position": torch.tensor([[2.0, 3.0, 4.0], [-3.0, 1.0, 2.0]], dtype=F64),
+}
+
+
+@pytest.mark.parametrize("key", [k for k in PARAMS if k != "translation"])
+def test_gradcheck_each_parameter(ellipsoid, key):
+    cam, lights = _view(14)
+    base = {k: v for k, v in PARAMS.items() if k in ("translation", "rotation")}
+    samples = torchigd.trace(ellipsoid, cam, {**base, key: PARAMS[key]}, lights=lights, spp=2, seed=7)
+
+    def f(value):
+        return torchigd.shade(samples, {**base, key: value})
+
+    assert gradcheck(f, (PARAMS[key].clone().requires_grad_(True),), check_forward_ad=True)
+
+
+def test_gradcheck_all_parameters_together(ellipsoid):
+    cam, lights = _view(12)
+    samples = torchigd.trace(ellipsoid, cam, PARAMS, lights=lights, spp=2, seed=3)
+    keys = list(PARAMS)
+
+    def f(*vals):
+        return torchigd.shade(samples, dict(zip(keys, vals)))
+
+    assert gradcheck(f, tuple(v.clone().requires_grad_(True) for v in PARAMS.values()), check_forward_ad=True)
+
+
+def test_gradcheck_rotation_about_custom_pivot():
+    s = trimesh.creation.icosphere(subdivisions=3)
+    mesh = torchigd.Mesh(s.vertices * np.array([1.0, 0.6, 0.4]), s.faces, pivot=(0.3, -0.2, 0.1))
+    cam, lights = _view(12)
+    w = torch.tensor([0.2, 0.4, -0.3], dtype=F64)
+    samples = torchigd.trace(mesh, cam, {"rotation": w}, lights=lights, spp=2)
+    assert gradcheck(lambda r: torchigd.shade(samples, {"rotation": r}), (w.clone().requires_grad_(True),))
+
+
+def test_rotation_about_pivot_is_rotation_plus_translation():
+    s = trimesh.creation.icosphere(subdivisions=3)
+    v = s.vertices * np.array([1.0, 0.6, 0.4])
+    pivot = np.array([0.3, -0.2, 0.1])
+    cam, lights = _view(24)
+    w = torch.tensor([0.2, 0.4, -0.3], dtype=F64)
+    R = torchigd.axis_angle_to_matrix(w).numpy()
+    a = torchigd.render(torchigd.Mesh(v, s.faces, pivot=pivot), cam, {"rotation": w}, lights=lights, spp=4)
+    b = torchigd.render(torchigd.Mesh(v, s.faces, pivot=(0, 0, 0)), cam,
+                        {"rotation": w, "translation": torch.tensor(pivot - R @ pivot)}, lights=lights, spp=4)
+    torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("key, direction", [
+    ("rotation", [1.0, 0, 0]), ("rotation", [0, 0, 1.0]),
+    ("camera_translation", [1.0, 0, 0]), ("camera_translation", [0, 0, 1.0]),
+    ("camera_rotation", [0, 1.0, 0]), ("camera_rotation", [0, 0, 1.0]),
+])
+def test_finite_differences(ellipsoid, key, direction):
+    size = 48
+    cam, lights = _view(size)
+    w = smooth_weight(size, size, seed=4)
+    d = torch.tensor(direction, dtype=F64)
+    px_angle = 1.0 / cam.fx  # radians per pixel at the centre
+    h = {"rotation": 0.5 * px_angle * 3.5, "camera_translation": 0.5 * 3.5 / cam.fx,
+         "camera_rotation": 0.5 * px_angle}[key]
+    if key == "camera_translation" and direction[2]:
+        h *= 3.5  # toward the scene: the image grows by h/z
+    grads = scalar_grad(ellipsoid, cam, lights, key, d, w, spp=32, seeds=range(4))
+    fds = scalar_fd(ellipsoid, cam, lights, key, d, h, w, spp=128, seeds=range(100, 103))
+    ok, diff, se = agree(grads, fds)
+    print(f"{key} {direction}: interior {grads.mean():.4f}, FD {fds.mean():.4f}")
+    assert ok, (grads, fds, diff, se)
+
+
+def test_albedo_and_light_intensity_are_linear(ellipsoid):
+    cam, lights = _view(16)
+    a = torch.tensor([0.5, 0.5, 0.5], dtype=F64, requires_grad=True)
+    img = torchigd.render(ellipsoid, cam, {"albedo": a}, lights=lights, spp=2)
+    img.sum().backward()
+    # the image is linear in the albedo: I = sum_c a_c dI/da_c
+    assert float((a.grad * a).sum()) == pytest.approx(float(img.sum()), rel=1e-9)
+
+
+def test_batch_matches_single_renders(ellipsoid):
+    cam, lights = _view(20)
+    t = torch.tensor([[0.0, 0, 0], [0.1, 0, 0], [0, -0.2, 0.1]], dtype=F64, requires_grad=True)
+    r = torch.tensor([0.1, 0.2, 0.3], dtype=F64)
+    batch = torchigd.render(ellipsoid, cam, {"translation": t, "rotation": r}, lights=lights, spp=2)
+    assert batch.shape == (3, 20, 20, 3)
+    for b in range(3):
+        single = torchigd.render(ellipsoid, cam, {"translation": t[b].detach(), "rotation": r}, lights=lights, spp=2)
+        assert torch.equal(batch[b].detach(), single)
+    batch[1].sum().backward()
+    assert t.grad[1].abs().sum() > 0 and torch.all(t.grad[0] == 0) and torch.all(t.grad[2] == 0)
+
+
+def test_batch_of_camera_poses_with_two_meshes(ellipsoid):
+    cam, lights = _view(16)
+    ct = torch.tensor([[0.0, 0, 0], [0.2, 0, 0]], dtype=F64)
+    tr = torch.tensor([[[-0.5, 0, 0], [0.5, 0, 0]], [[-0.5, 0, 0], [0.6, 0, 0]]], dtype=F64)
+    out = torchigd.render([ellipsoid, ellipsoid], cam, {"camera_translation": ct, "translation": tr}, lights=lights,
+                          spp=1)
+    assert out.shape == (2, 16, 16, 3)
+    single = torchigd.render([ellipsoid, ellipsoid], cam, {"camera_translation": ct[1], "translation": tr[1]},
+                             lights=lights, spp=1)
+    assert torch.equal(out[1], single)
+
+
+@pytest.mark.parametrize("params, match", [
+    ({"rotation": torch.zeros(2)}, "rotation.*shape"),
+    ({"rotation": torch.zeros(2, 3, 3)}, "rotation.*shape"),
+    ({"rotation": torch.tensor([0.0, float("nan"), 0])}, "rotation.*NaN"),
+    ({"camera_rotation": torch.zeros(4)}, "camera_rotation.*shape"),
+    ({"camera_translation": torch.tensor([float("inf"), 0, 0])}, "camera_translation.*Inf"),
+    ({"translation": torch.zeros(2, 3), "rotation": torch.zeros(3, 3)}, "rotation.*batch size 3"),
+    ({"albedo": torch.zeros(2)}, "albedo.*shape"),
+    ({"light_intensity": torch.tensor([-1.0])}, "light_intensity.*non-negative"),
+    ({"light_position": torch.zeros(2, 2)}, "light_position.*shape"),
+])
+def test_bad_pose_params(ellipsoid, params, match):
+    cam = torchigd.Camera.look_at(eye=(0, 0, 4), target=(0, 0, 0), fov=40, width=8, height=8)
+    with pytest.raises(ValueError, match=match):
+        torchigd.render(ellipsoid, cam, params, lights=[torchigd.PointLight((1, 1, 1), 1.0)], spp=1)
+
+
+def test_bad_pivot():
+    with pytest.raises(ValueError, match="pivot"):
+        torchigd.Mesh(np.eye(3), [[0, 1, 2]], pivot=(1.0, 2.0))
+    with pytest.raises(ValueError, match="pivot.*NaN"):
+        torchigd.Mesh(np.eye(3), [[0, 1, 2]], pivot=(1.0, 2.0, math.nan))
+
+
+def test_axis_angle_matrix():
+    w = torch.tensor([0.3, -0.4, 1.2], dtype=F64)
+    R = torchigd.axis_angle_to_matrix(w)
+    torch.testing.assert_close(R @ R.T, torch.eye(3, dtype=F64))
+    torch.testing.assert_close(R @ w, w)  # the axis is fixed
+    theta = float(w.norm())
+    assert float(torch.trace(R)) == pytest.approx(1 + 2 * math.cos(theta))
+    z = torch.zeros(3, dtype=F64, requires_grad=True)
+    R0 = torchigd.axis_angle_to_matrix(z)
+    R0[0, 1].backward()
+    assert torch.isfinite(z.grad).all() and z.grad[2] == pytest.approx(-1.0)
