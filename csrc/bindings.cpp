@@ -108,6 +108,8 @@ PYBIND11_MODULE(_tracer, m) {
              }),
              py::arg("vertices"), py::arg("faces"))
         .def_property_readonly("num_faces", &MeshBVH::num_faces);
+    m.def("live_bvh_count", &MeshBVH::live_count, "mesh BVHs alive in the process");
+    m.def("device_alive", &Device::alive, "whether the shared Embree device exists");
 
     py::class_<Settings>(m, "Settings")
         .def(py::init([](int width, int height, double fx, double fy, double cx, double cy, int filter, int spp,

@@ -1,5 +1,6 @@
 #include "embree_scene.h"
 
+#include <atomic>
 #include <mutex>
 #include <stdexcept>
 
@@ -9,6 +10,9 @@ namespace {
 // Embree reports errors through a callback, possibly from its build threads;
 // keep the last message so the call that caused it can raise it.
 std::mutex g_error_mutex;
+std::atomic<int64_t> g_live_bvhs{0};
+std::mutex g_device_mutex;
+std::weak_ptr<Device> g_device;
 std::string g_last_error;
 
 void on_embree_error(void*, RTCError code, const char* message) {
@@ -36,16 +40,21 @@ void Device::check(const char* what) const {
 }
 
 std::shared_ptr<Device> Device::shared() {
-    static std::mutex mutex;
-    static std::weak_ptr<Device> weak;
-    std::lock_guard<std::mutex> lock(mutex);
-    std::shared_ptr<Device> dev = weak.lock();
+    std::lock_guard<std::mutex> lock(g_device_mutex);
+    std::shared_ptr<Device> dev = g_device.lock();
     if (!dev) {
         dev = std::make_shared<Device>();
-        weak = dev;
+        g_device = dev;
     }
     return dev;
 }
+
+bool Device::alive() {
+    std::lock_guard<std::mutex> lock(g_device_mutex);
+    return !g_device.expired();
+}
+
+int64_t MeshBVH::live_count() { return g_live_bvhs.load(); }
 
 MeshBVH::MeshBVH(const double* vertices, int64_t num_vertices, const int64_t* faces, int64_t num_faces)
     : device_(Device::shared()),
@@ -72,10 +81,12 @@ MeshBVH::MeshBVH(const double* vertices, int64_t num_vertices, const int64_t* fa
     rtcReleaseGeometry(geom);
     rtcCommitScene(scene_);
     device_->check("building the mesh BVH");
+    ++g_live_bvhs;
 }
 
 MeshBVH::~MeshBVH() {
     if (scene_) rtcReleaseScene(scene_);
+    --g_live_bvhs;
 }
 
 void MeshBVH::surface(uint32_t f, double b1, double b2, Vec3& point, Vec3& normal) const {

@@ -27,6 +27,7 @@ class Device {
     void check(const char* what) const;
     // The process-wide device; released when no mesh or scene holds it.
     static std::shared_ptr<Device> shared();
+    static bool alive();
 
   private:
     RTCDevice device_ = nullptr;
@@ -46,6 +47,8 @@ class MeshBVH {
     // unnormalised normal (zero for a degenerate face).
     void surface(uint32_t f, double b1, double b2, Vec3& point, Vec3& normal) const;
     const std::shared_ptr<Device>& device() const { return device_; }
+    // BVHs alive in the process (leak checks).
+    static int64_t live_count();
 
   private:
     Vec3 vertex(uint32_t i) const { return {vertices_[3 * i], vertices_[3 * i + 1], vertices_[3 * i + 2]}; }

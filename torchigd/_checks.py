@@ -9,10 +9,23 @@ import numpy as np
 import torch
 
 
+# Largest coordinate accepted: beyond it float32 tracing cannot tell points apart.
+MAX_COORD = 1e15
+# Largest intensity/albedo accepted: keeps every intermediate finite in float64.
+MAX_RADIOMETRIC = 1e30
+MAX_IMAGE_SIDE = 16384
+MAX_SPP = 1 << 20
+
+
 def to_numpy(value, name: str) -> np.ndarray:
     """A numpy view of an array-like (numpy, torch, list); TypeError otherwise."""
     if isinstance(value, torch.Tensor):
-        return value.detach().cpu().numpy()
+        if value.device.type == "meta":
+            raise ValueError(f"{name}: a meta tensor has no values")
+        t = value.detach().cpu()
+        if t.dtype in (torch.bfloat16, torch.float16):
+            t = t.float()  # numpy has no bfloat16
+        return t.numpy()
     if isinstance(value, np.ndarray):
         return value
     if isinstance(value, (list, tuple, numbers.Number)):
@@ -59,18 +72,33 @@ def rgb(value, name: str, *, nonnegative: bool = True) -> np.ndarray:
     return arr
 
 
-def positive_int(value, name: str) -> int:
+def positive_int(value, name: str, maximum: int | None = None) -> int:
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (numbers.Integral, np.integer)):
         raise TypeError(f"{name}: expected a positive integer, got {value!r}")
     if value <= 0:
         raise ValueError(f"{name}: expected a positive integer, got {value}")
+    if maximum is not None and value > maximum:
+        raise ValueError(f"{name}: at most {maximum} is supported, got {value}")
     return int(value)
+
+
+def bounded(value, name: str, limit: float):
+    """Raises ValueError when |value| exceeds `limit` anywhere (numpy or torch)."""
+    if isinstance(value, torch.Tensor):
+        arr = value.detach().abs().max().item() if value.numel() else 0.0
+    else:
+        arr = float(np.abs(value).max()) if np.size(value) else 0.0
+    if arr > limit:
+        raise ValueError(f"{name}: magnitude {arr:.3g} exceeds {limit:.0e}, beyond what the renderer represents")
+    return value
 
 
 def finite_tensor(value, name: str) -> torch.Tensor:
     """A floating torch tensor (numbers and arrays are converted), finite."""
     if not isinstance(value, torch.Tensor):
         value = torch.as_tensor(float_array(value, name))
+    if value.device.type == "meta":
+        raise ValueError(f"{name}: a meta tensor has no values")
     if not (value.is_floating_point()):
         if value.dtype == torch.bool or value.is_complex():
             raise TypeError(f"{name}: expected a real floating tensor, got {value.dtype}")

@@ -19,8 +19,8 @@ class Camera:
     """
 
     def __init__(self, width, height, fx, fy, cx, cy, rotation, position):
-        self.width = _checks.positive_int(width, "width")
-        self.height = _checks.positive_int(height, "height")
+        self.width = _checks.positive_int(width, "width", _checks.MAX_IMAGE_SIDE)
+        self.height = _checks.positive_int(height, "height", _checks.MAX_IMAGE_SIDE)
         for name, val in (("fx", fx), ("fy", fy)):
             if not (math.isfinite(val) and val > 0):
                 raise ValueError(f"{name}: focal length must be a positive finite number, got {val}")
@@ -32,7 +32,7 @@ class Camera:
         if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
             raise ValueError("rotation: expected a proper rotation matrix (orthonormal, det +1)")
         self.rotation = R
-        self.position = _checks.vec3(position, "position")
+        self.position = _checks.bounded(_checks.vec3(position, "position"), "position", _checks.MAX_COORD)
 
     @classmethod
     def look_at(cls, eye, target, up=(0.0, 1.0, 0.0), fov=45.0, width=256, height=256) -> "Camera":
@@ -40,12 +40,14 @@ class Camera:
         eye = _checks.vec3(eye, "eye")
         target = _checks.vec3(target, "target")
         up = _checks.vec3(up, "up")
-        width = _checks.positive_int(width, "width")
-        height = _checks.positive_int(height, "height")
+        width = _checks.positive_int(width, "width", _checks.MAX_IMAGE_SIDE)
+        height = _checks.positive_int(height, "height", _checks.MAX_IMAGE_SIDE)
         if isinstance(fov, bool) or not isinstance(fov, (int, float, np.floating, np.integer)):
             raise TypeError(f"fov: expected a number of degrees, got {fov!r}")
         if not (math.isfinite(fov) and 0 < fov < 180):
             raise ValueError(f"fov: expected degrees in (0, 180), got {fov}")
+        _checks.bounded(eye, "eye", _checks.MAX_COORD)
+        _checks.bounded(target, "target", _checks.MAX_COORD)
         forward = target - eye
         dist = np.linalg.norm(forward)
         if dist <= 1e-12 * max(1.0, np.abs(eye).max()):
@@ -59,6 +61,8 @@ class Camera:
         right /= np.linalg.norm(right)
         down = np.cross(forward, right)
         fx = 0.5 * width / math.tan(math.radians(fov) / 2)
+        if not (math.isfinite(fx) and fx < 1e12):
+            raise ValueError(f"fov: {fov} degrees is too narrow to represent")
         R = np.stack([right, down, forward], axis=1)
         return cls(width, height, fx, fx, width / 2.0, height / 2.0, R, eye)
 

@@ -137,6 +137,10 @@ def resolve(params, meshes, lights, camera) -> Resolved:
         if v.device != device:
             raise ValueError(f"params[{k!r}]: on {v.device}, but other params are on {device}")
     cpu = {k: v.to(device="cpu", dtype=F64) for k, v in values.items()}
+    for k, v in cpu.items():
+        limit = _checks.MAX_RADIOMETRIC if k in ("albedo", "light_intensity") else (
+            1e6 if k.endswith("rotation") else _checks.MAX_COORD)
+        _checks.bounded(v, f"params[{k!r}]", limit)
 
     M, L = len(meshes), len(lights)
     if "translation" in cpu:
@@ -160,6 +164,8 @@ def resolve(params, meshes, lights, camera) -> Resolved:
         light_I = _per_item(cpu["light_intensity"], "light_intensity", L, "light(s)", allow_scalar_rows=True)
         if bool((light_I.detach() < 0).any()):
             raise ValueError("params['light_intensity']: must be non-negative")
+    if "albedo" in cpu and bool((albedo.detach() < 0).any()):
+        raise ValueError("params['albedo']: must be non-negative")
     else:
         light_I = torch.as_tensor(np.array([l.intensity for l in lights]).reshape(L, 3), dtype=F64)
 

@@ -41,12 +41,12 @@ def _tracer():
 def _settings(meshes, camera, spp, seed, filter, background, threads):
     if not isinstance(camera, Camera):
         raise TypeError(f"cam: expected a torchigd.Camera, got {type(camera).__name__}")
-    spp = _checks.positive_int(spp, "spp")
+    spp = _checks.positive_int(spp, "spp", _checks.MAX_SPP)
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed: expected a non-negative integer, got {seed!r}")
     if not isinstance(filter, str) or filter not in FILTERS:
         raise ValueError(f"filter: expected one of {sorted(FILTERS)}, got {filter!r}")
-    background = _checks.rgb(background, "background")
+    background = _checks.bounded(_checks.rgb(background, "background"), "background", _checks.MAX_RADIOMETRIC)
     threads = 0 if threads is None else _checks.positive_int(threads, "threads")
     scale = _scene_scale(meshes)
     return _tracer().Settings(
@@ -133,7 +133,12 @@ class _EstimatorFunction(torch.autograd.Function):
         tensors = ctx.saved_tensors
         _warn_box(ctx.box_filter)
         g = np.ascontiguousarray(grad_image.detach().to(F64).cpu().numpy())
+        if not np.all(np.isfinite(g)):
+            raise ValueError("grad_output: the gradient flowing into render contains NaN or Inf")
         grads = ctx.samples.gradient(_paramset(tensors), g)
+        for k in _GRAD_KEYS:
+            if not np.all(np.isfinite(grads[k])):
+                raise ValueError(f"params: the gradient of {k} overflowed float64 (scene values too extreme)")
         out = [torch.from_numpy(grads[k]) if need else None for k, need in zip(_GRAD_KEYS, ctx.needs_input_grad[2:])]
         return (None, None, *out)
 
@@ -167,7 +172,12 @@ def _warn_box(is_box):
 
 
 def _finish(image: torch.Tensor, r: Resolved) -> torch.Tensor:
-    return image.to(device=r.device, dtype=r.dtype)
+    out = image.to(device=r.device, dtype=r.dtype)
+    if not bool(torch.isfinite(out.detach()).all()):
+        top = float(image.detach().abs().max())
+        raise ValueError(f"params: the image (largest value {top:.3g}) does not fit in {r.dtype}; "
+                         "use float64 params or dimmer lights")
+    return out
 
 
 def render(meshes, cam, params=None, *, lights=(), spp=16, seed=0, filter="gaussian", background=0.0,

@@ -27,6 +27,7 @@ class Mesh:
     def __init__(self, vertices, faces, albedo=(0.8, 0.8, 0.8), pivot=None):
         v = _checks.float_array(vertices, "vertices")
         _checks.check_shape(v.shape, (None, 3), "vertices")
+        _checks.bounded(v, "vertices", _checks.MAX_COORD)
         if v.shape[0] == 0:
             raise ValueError("vertices: the mesh is empty (no vertices)")
         f = _checks.to_numpy(faces, "faces")
@@ -44,25 +45,43 @@ class Mesh:
             raise ValueError(f"faces: indices must lie in [0, {v.shape[0] - 1}], got range [{f.min()}, {f.max()}]")
         self.vertices = np.ascontiguousarray(v)
         self.faces = f
-        self.albedo = _checks.rgb(albedo, "albedo")
-        self.pivot = self.vertices.mean(axis=0) if pivot is None else _checks.vec3(pivot, "pivot")
+        self.albedo = _checks.bounded(_checks.rgb(albedo, "albedo"), "albedo", _checks.MAX_RADIOMETRIC)
+        self.pivot = self.vertices.mean(axis=0) if pivot is None else _checks.bounded(
+            _checks.vec3(pivot, "pivot"), "pivot", _checks.MAX_COORD)
         self._bounds = (self.vertices.min(axis=0), self.vertices.max(axis=0))
         self._bvh = None
         self._lock = threading.Lock()
 
     @classmethod
-    def load(cls, path, albedo=(0.8, 0.8, 0.8), pivot=None) -> "Mesh":
-        """Loads a mesh file (obj, ply, stl, glb, ...) through trimesh; scenes are merged."""
+    def load(cls, path, albedo=(0.8, 0.8, 0.8), pivot=None, max_bytes: int = 2**31) -> "Mesh":
+        """Loads a mesh file (obj, ply, stl, glb, off, ...) through trimesh; scenes are merged.
+
+        Only the given file is read: its bytes are handed to trimesh without a
+        resolver, so references to other files (OBJ material libraries, glTF
+        external buffers) are not followed, and nothing in the file is executed.
+        Files larger than ``max_bytes`` are refused.
+        """
+        import io
+
         import trimesh
 
         path = os.fspath(path)
         if not os.path.isfile(path):
             raise ValueError(f"path: no such file: {path!r}")
+        size = os.path.getsize(path)
+        if size > max_bytes:
+            raise ValueError(f"path: {path!r} is {size} bytes, more than max_bytes={max_bytes}")
+        ext = os.path.splitext(path)[1].lower().lstrip(".")
+        if not ext:
+            raise ValueError(f"path: {path!r} has no extension to tell its format")
+        with open(path, "rb") as f:
+            data = f.read()
         try:
-            loaded = trimesh.load(path, force="mesh", process=False)
+            loaded = trimesh.load(io.BytesIO(data), file_type=ext, force="mesh", process=False, resolver=None,
+                                  allow_remote=False)
         except Exception as exc:
             raise ValueError(f"path: trimesh could not read {path!r}: {exc}") from exc
-        if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+        if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0 or len(loaded.vertices) == 0:
             raise ValueError(f"path: {path!r} holds no triangle mesh")
         return cls(np.asarray(loaded.vertices), np.asarray(loaded.faces), albedo=albedo, pivot=pivot)
 
@@ -131,8 +150,8 @@ class PointLight:
     """
 
     def __init__(self, position, intensity=1.0):
-        self.position = _checks.vec3(position, "position")
-        self.intensity = _checks.rgb(intensity, "intensity")
+        self.position = _checks.bounded(_checks.vec3(position, "position"), "position", _checks.MAX_COORD)
+        self.intensity = _checks.bounded(_checks.rgb(intensity, "intensity"), "intensity", _checks.MAX_RADIOMETRIC)
 
     def __repr__(self):
         return f"PointLight(position={self.position.tolist()}, intensity={self.intensity.tolist()})"
