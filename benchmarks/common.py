@@ -13,6 +13,39 @@ sys.path.insert(0, os.path.join(HERE, "..", "examples"))
 from render_bunny import bunny_scene  # noqa: E402
 
 
+def scaled_bunny_scene(size=256):
+    """The issue's benchmark scene: the bundled bunny centred and scaled x10,
+    a camera 2.2 sizes away on +z (fov 30), one point light. Returns the mesh,
+    camera, lights and a dict describing them (for other renderers)."""
+    import torchigd
+
+    base, _, _ = bunny_scene(size)
+    lo, hi = base.bounds()
+    centre = (lo + hi) / 2
+    vertices = (base.vertices - centre) * 10.0
+    mesh = torchigd.Mesh(vertices, base.faces, albedo=(0.8, 0.75, 0.7))
+    diag = float(np.linalg.norm(hi - lo)) * 10.0
+    eye = np.array([0.0, 0.0, 2.2 * diag])
+    cam = torchigd.Camera.look_at(eye=eye, target=(0, 0, 0), fov=30.0, width=size, height=size)
+    light_pos = diag * np.array([1.0, 2.0, 3.0])
+    light = torchigd.PointLight(light_pos, 20.0 * diag * diag)
+    desc = dict(vertices=vertices, faces=base.faces, albedo=(0.8, 0.75, 0.7), eye=eye, fov=30.0, size=size,
+                light_pos=light_pos, light_intensity=20.0 * diag * diag, distance=2.2 * diag)
+    return mesh, cam, [light], desc
+
+
+def bare_embree(mesh, cam, lights, spp):
+    """A callable tracing exactly the primary and shadow rays of a render of
+    `mesh` (same samples, same packets), with nothing else: the Embree limit."""
+    from torchigd import _tracer
+    from torchigd.params import resolve
+    from torchigd.rendering import _paramset, _settings
+
+    settings = _settings([mesh], cam, spp, 0, "gaussian", 0.0, None)
+    p = _paramset(resolve({}, [mesh], lights, cam).tensors())
+    return lambda: _tracer.trace_rays_only([mesh.bvh], settings, p)
+
+
 def best_time(fn, repeat=5, warmup=1):
     """Minimum wall time of fn() over `repeat` runs after `warmup` runs (seconds)."""
     return interleaved_times({"f": fn}, repeat, warmup)["f"]
@@ -47,4 +80,4 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-__all__ = ["bunny_scene", "best_time", "interleaved_times", "markdown_table", "peak_rss_mb", "np"]
+__all__ = ["bare_embree", "scaled_bunny_scene", "bunny_scene", "best_time", "interleaved_times", "markdown_table", "peak_rss_mb", "np"]

@@ -10,17 +10,7 @@ import os
 import torch
 
 import torchigd
-from torchigd import _tracer
-from torchigd.rendering import _paramset, _settings
-from torchigd.params import resolve
-
-from common import HERE, bunny_scene, interleaved_times
-
-
-def bare_embree(mesh, cam, lights, spp):
-    settings = _settings([mesh], cam, spp, 0, "gaussian", 0.0, None)
-    p = _paramset(resolve({}, [mesh], lights, cam).tensors())
-    return lambda: _tracer.trace_rays_only([mesh.bvh], settings, p)
+from common import HERE, bare_embree, bunny_scene, interleaved_times
 
 
 def main():

@@ -3,6 +3,7 @@
 #include <cmath>
 #include <limits>
 
+#include "ray_packet.h"
 #include "sample_eval.h"
 #include "sampler.h"
 
@@ -24,37 +25,8 @@ void make_primary_packet(const Settings& s, const Mat3& Rc, const Vec3& tc, cons
                          RTCRayHit16& rh, Vec3* dirs) {
     for (int i = 0; i < 16; ++i) {
         dirs[i] = mul(Rc, camera_ray_dir(s.intr, us[i], vs[i]));
-        rh.ray.org_x[i] = static_cast<float>(tc.x);
-        rh.ray.org_y[i] = static_cast<float>(tc.y);
-        rh.ray.org_z[i] = static_cast<float>(tc.z);
-        rh.ray.dir_x[i] = static_cast<float>(dirs[i].x);
-        rh.ray.dir_y[i] = static_cast<float>(dirs[i].y);
-        rh.ray.dir_z[i] = static_cast<float>(dirs[i].z);
-        rh.ray.tnear[i] = 0.0f;
-        rh.ray.tfar[i] = std::numeric_limits<float>::infinity();
-        rh.ray.time[i] = 0.0f;
-        rh.ray.mask[i] = 0xFFFFFFFFu;
-        rh.ray.id[i] = i;
-        rh.ray.flags[i] = 0;
-        rh.hit.geomID[i] = RTC_INVALID_GEOMETRY_ID;
-        rh.hit.instID[0][i] = RTC_INVALID_GEOMETRY_ID;
+        set_hit_lane(rh, i, tc, dirs[i]);
     }
-}
-
-// A shadow ray from o toward the light at o + dir, stopping just short of it.
-void set_shadow_lane(RTCRay16& sr, int i, const Vec3& o, const Vec3& dir) {
-    sr.org_x[i] = static_cast<float>(o.x);
-    sr.org_y[i] = static_cast<float>(o.y);
-    sr.org_z[i] = static_cast<float>(o.z);
-    sr.dir_x[i] = static_cast<float>(dir.x);
-    sr.dir_y[i] = static_cast<float>(dir.y);
-    sr.dir_z[i] = static_cast<float>(dir.z);
-    sr.tnear[i] = 0.0f;
-    sr.tfar[i] = 1.0f - 1e-4f;
-    sr.time[i] = 0.0f;
-    sr.mask[i] = 0xFFFFFFFFu;
-    sr.id[i] = i;
-    sr.flags[i] = 0;
 }
 
 // Shadow-ray origin: off the surface by more than float32 rounding of the hit.
@@ -279,9 +251,13 @@ ParamSet Integrator::gradient(const double* grad_image, const Poll& poll, const 
     parallel_for(
         n, s_.threads,
         [&](int band) {
+            // accumulate in a task-local set: neighbouring entries of `partial`
+            // share cache lines, and two threads writing them would thrash
+            ParamSet acc = zeros_like(p_);
             band_hits(band, cache, [&](const HitRecord& r) {
-                accumulate_gradient(evaluate_sample(r, s_, p_, true), r, s_, p_, w, grad_image, partial[band]);
+                accumulate_gradient(evaluate_sample(r, s_, p_, true), r, s_, p_, w, grad_image, acc);
             });
+            partial[band] = std::move(acc);
         },
         poll);
     ParamSet total = zeros_like(p_);
@@ -377,8 +353,10 @@ ParamSet shade_gradient(const std::vector<HitRecord>& recs, const Settings& s, c
         [&](int chunk) {
             const size_t lo = static_cast<size_t>(chunk) * kRecordChunk;
             const size_t hi = std::min(recs.size(), lo + kRecordChunk);
+            ParamSet acc = zeros_like(p);  // task-local, as in Integrator::gradient
             for (size_t i = lo; i < hi; ++i)
-                accumulate_gradient(evaluate_sample(recs[i], s, p, false), recs[i], s, p, w, grad_image, partial[chunk]);
+                accumulate_gradient(evaluate_sample(recs[i], s, p, false), recs[i], s, p, w, grad_image, acc);
+            partial[chunk] = std::move(acc);
         },
         poll);
     ParamSet total = zeros_like(p);

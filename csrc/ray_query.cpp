@@ -3,6 +3,8 @@
 #include <algorithm>
 #include <limits>
 
+#include "ray_packet.h"
+
 namespace tigd {
 
 RayHits intersect_rays(const TopLevel& scene, const double* org, const double* dir, int64_t n, int threads,
@@ -27,20 +29,8 @@ RayHits intersect_rays(const TopLevel& scene, const double* org, const double* d
                     const int64_t r = 16 * p + i;
                     valid[i] = r < n ? -1 : 0;
                     const int64_t k = r < n ? r : 0;
-                    rh.ray.org_x[i] = float(org[3 * k]);
-                    rh.ray.org_y[i] = float(org[3 * k + 1]);
-                    rh.ray.org_z[i] = float(org[3 * k + 2]);
-                    rh.ray.dir_x[i] = float(dir[3 * k]);
-                    rh.ray.dir_y[i] = float(dir[3 * k + 1]);
-                    rh.ray.dir_z[i] = float(dir[3 * k + 2]);
-                    rh.ray.tnear[i] = 0.0f;
-                    rh.ray.tfar[i] = std::numeric_limits<float>::infinity();
-                    rh.ray.time[i] = 0.0f;
-                    rh.ray.mask[i] = 0xFFFFFFFFu;
-                    rh.ray.id[i] = i;
-                    rh.ray.flags[i] = 0;
-                    rh.hit.geomID[i] = RTC_INVALID_GEOMETRY_ID;
-                    rh.hit.instID[0][i] = RTC_INVALID_GEOMETRY_ID;
+                    set_hit_lane(rh, i, Vec3{org[3 * k], org[3 * k + 1], org[3 * k + 2]},
+                                 Vec3{dir[3 * k], dir[3 * k + 1], dir[3 * k + 2]});
                 }
                 rtcIntersect16(valid, scene.scene(), &ctx, &rh);
                 for (int i = 0; i < 16; ++i) {

@@ -111,7 +111,7 @@ def test_albedo_and_light_intensity_are_linear(ellipsoid):
     img = torchigd.render(ellipsoid, cam, {"albedo": a}, lights=lights, spp=2)
     img.sum().backward()
     # the image is linear in the albedo: I = sum_c a_c dI/da_c
-    assert float((a.grad * a).sum()) == pytest.approx(float(img.detach().sum()), rel=1e-9)
+    assert float((a.grad * a.detach()).sum()) == pytest.approx(float(img.detach().sum()), rel=1e-9)
 
 
 def test_batch_matches_single_renders(ellipsoid):

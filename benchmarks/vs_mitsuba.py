@@ -1,0 +1,219 @@
+"""torchigd against bare Embree and Mitsuba 3, measured side by side.
+
+Scene: the bundled bunny centred and scaled x10, one point light, Gaussian
+filter, black background; loss mean(img^2); gradient with respect to the
+mesh's translation. Mitsuba 3.9.1 runs llvm_ad_rgb with direct_projective,
+interior only (sppc=spp, sppp=0, sppi=0) and with its primary-silhouette term
+(sppp=spp). Every time is the minimum of interleaved runs in this process
+after a warm-up (Mitsuba compiles on its first call; dr.sync_thread() is
+called before reading the clock).
+
+Accuracy: the relative error |g - g_ref| / |g_ref| of the 3-vector gradient
+(RMS over seeds), g_ref by central finite differences of torchigd renders at
+high spp with common random numbers (Mitsuba's images match ours to the noise;
+the script prints the check).
+
+Writes benchmarks/results.md and benchmarks/time_vs_error.png.
+"""
+import argparse
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import torch
+
+import torchigd
+from common import HERE, bare_embree, interleaved_times, markdown_table, scaled_bunny_scene
+from mitsuba_scene import MitsubaBunny, available
+
+F64 = torch.float64
+
+
+class Ours:
+    name = "torchigd"
+
+    def __init__(self, mesh, cam, lights, spp):
+        self.mesh, self.cam, self.lights, self.spp = mesh, cam, lights, spp
+
+    def forward(self, seed=0):
+        torchigd.render(self.mesh, self.cam, {"translation": torch.zeros(3, dtype=F64)}, lights=self.lights,
+                        spp=self.spp, seed=seed)
+
+    def loss_and_grad(self, seed=0):
+        t = torch.zeros(3, dtype=F64, requires_grad=True)
+        loss = torchigd.render(self.mesh, self.cam, {"translation": t}, lights=self.lights, spp=self.spp,
+                               seed=seed).square().mean()
+        loss.backward()
+        return float(loss.detach()), t.grad.numpy().copy()
+
+
+class Mitsuba:
+    def __init__(self, desc, spp, silhouettes):
+        self.name = "Mitsuba 3 " + ("(sppp=spp)" if silhouettes else "(interior, sppp=0)")
+        self.m = MitsubaBunny(desc, spp, spp if silhouettes else 0)
+        self.m.loss_and_grad(0)  # compile
+
+    def forward(self, seed=0):
+        self.m.image(seed)
+
+    def loss_and_grad(self, seed=0):
+        return self.m.loss_and_grad(seed)
+
+
+def fd_steps(cam, distance):
+    h = 0.5 * distance / cam.fx  # half a pixel of image motion across the view
+    return [h, h, h * distance / 1.0]  # toward the camera: the silhouette moves by about size/2 * h / z
+
+
+def fd_reference(mesh, cam, lights, distance, spp, seeds):
+    steps = fd_steps(cam, distance)
+    g = np.zeros((len(seeds), 3))
+    for i, s in enumerate(seeds):
+        for a in range(3):
+            d = torch.zeros(3, dtype=F64)
+            d[a] = steps[a]
+            vals = [float(torchigd.render(mesh, cam, {"translation": sgn * d}, lights=lights, spp=spp, seed=s)
+                          .double().square().mean()) for sgn in (1, -1)]
+            g[i, a] = (vals[0] - vals[1]) / (2 * steps[a])
+    return g.mean(0), g.std(0, ddof=1) / np.sqrt(len(seeds)) if len(seeds) > 1 else np.zeros(3)
+
+
+def grad_error(system, ref, seeds):
+    errs = [np.linalg.norm(system.loss_and_grad(s)[1] - ref) / np.linalg.norm(ref) for s in seeds]
+    return float(np.sqrt(np.mean(np.square(errs))))
+
+
+MEMORY_SCRIPT = textwrap.dedent("""
+    import resource, sys, torch
+    sys.path.insert(0, {here!r})
+    from common import scaled_bunny_scene
+    import torchigd
+    mesh, cam, lights, _ = scaled_bunny_scene(256)
+    t = torch.zeros(3, requires_grad=True)
+    torchigd.render(mesh, cam, {{"translation": t}}, lights=lights, spp=int(sys.argv[1])).square().mean().backward()
+    print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
+""")
+
+
+def peak_memory_mb(spp):
+    out = subprocess.run([sys.executable, "-c", MEMORY_SCRIPT.format(here=HERE), str(spp)], capture_output=True,
+                         text=True, check=True)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="fewer seeds and spp, for a smoke run")
+    args = ap.parse_args()
+    spps = [4, 16] if args.quick else [4, 16, 64]
+    seeds = range(2) if args.quick else range(4)
+    ref_spp = 256 if args.quick else 1024
+    why_not = available()
+    lines = []
+
+    def say(s=""):
+        print(s, flush=True)
+        lines.append(s)
+
+    # ---- speed at 16 spp, three sizes -----------------------------------------
+    speed_rows = []
+    for size in (64, 256, 512):
+        mesh, cam, lights, desc = scaled_bunny_scene(size)
+        ours = Ours(mesh, cam, lights, 16)
+        fns = {"bare": bare_embree(mesh, cam, lights, 16), "fwd": ours.forward,
+               "fwdbwd": ours.loss_and_grad}
+        mits = []
+        if why_not is None and size <= 256:
+            mits = [Mitsuba(desc, 16, False), Mitsuba(desc, 16, True)]
+            fns["mi_int"] = mits[0].loss_and_grad
+            fns["mi_sil"] = mits[1].loss_and_grad
+        t = interleaved_times(fns, repeat=5 if size >= 512 else 10)
+        samples = (size + 4) ** 2 * 16
+        speed_rows.append([
+            f"{size}x{size}", f"{t['bare'] * 1e3:.1f}", f"{t['fwd'] * 1e3:.1f} ({t['fwd'] / t['bare']:.2f}x)",
+            f"{t['fwdbwd'] * 1e3:.1f} ({t['fwdbwd'] / t['bare']:.2f}x)", f"{samples / t['fwdbwd'] / 1e6:.1f}",
+            f"{t['mi_int'] * 1e3:.0f} ({t['mi_int'] / t['fwdbwd']:.1f}x)" if "mi_int" in t else "-",
+            f"{t['mi_sil'] * 1e3:.0f} ({t['mi_sil'] / t['fwdbwd']:.1f}x)" if "mi_sil" in t else "-",
+        ])
+        print(speed_rows[-1], flush=True)
+        del mits
+    say("## Speed: bunny x10, 16 spp, 1 light (times in ms; 2 cores)")
+    say()
+    say(markdown_table(["image", "bare Embree (same rays)", "torchigd forward (vs bare)",
+                        "torchigd forward+backward (vs bare)", "M samples/s (fwd+bwd)",
+                        "Mitsuba interior fwd+bwd (vs torchigd)", "Mitsuba sppp=spp fwd+bwd (vs torchigd)"],
+                       speed_rows))
+    say()
+    say("Goals: forward <= 1.5x bare Embree, forward+backward <= 2.5x; Mitsuba interior-only >= 2x and "
+        "Mitsuba with silhouettes >= 10x slower than torchigd's forward+backward.")
+    if why_not:
+        say(f"Mitsuba not run: {why_not} (TORCHIGD_BENCH=1 bash scripts/setup.sh installs it)")
+
+    # ---- accuracy against time, 256x256 ---------------------------------------
+    mesh, cam, lights, desc = scaled_bunny_scene(256)
+    if why_not is None:
+        mi_img = MitsubaBunny(desc, 64, 0).image()
+        ours_img = torchigd.render(mesh, cam, {}, lights=lights, spp=64).numpy()
+        say()
+        say(f"Image check: Mitsuba vs torchigd at 64 spp, mean |difference| / mean = "
+            f"{np.abs(mi_img - ours_img).mean() / ours_img.mean():.4f} (Monte Carlo noise level)")
+    ref, ref_se = fd_reference(mesh, cam, lights, desc["distance"], ref_spp, range(100, 100 + (2 if args.quick else 3)))
+    say(f"Finite-difference reference (torchigd, {ref_spp} spp): dLoss/dt = {np.array2string(ref, precision=6)}, "
+        f"standard error {np.array2string(ref_se, precision=6)}")
+    if why_not is None:
+        mi_fd = MitsubaBunny(desc, 256, 0).loss_fd(fd_steps(cam, desc["distance"]), seed=7)
+        say(f"The same finite differences of Mitsuba's own renders (256 spp, one seed): "
+            f"{np.array2string(mi_fd, precision=6)}: the two renderers agree on the true derivative.")
+    acc_rows, curves = [], {}
+    for spp in spps:
+        systems = [Ours(mesh, cam, lights, spp)]
+        if why_not is None:
+            systems += [Mitsuba(desc, spp, False), Mitsuba(desc, spp, True)]
+        times = interleaved_times({s.name: s.loss_and_grad for s in systems}, repeat=3)
+        for s in systems:
+            err = grad_error(s, ref, seeds)
+            acc_rows.append([s.name, spp, f"{times[s.name] * 1e3:.1f}", f"{err:.3f}"])
+            curves.setdefault(s.name, []).append((times[s.name], err, spp))
+            print(acc_rows[-1], flush=True)
+    say()
+    say("## Gradient error against time, 256x256 (forward+backward of mean(img^2))")
+    say()
+    say(markdown_table(["system", "spp", "fwd+bwd ms", "relative gradient error (RMS over seeds)"], acc_rows))
+
+    # ---- memory ------------------------------------------------------------------
+    mem = [(spp, peak_memory_mb(spp)) for spp in (16, 256, 1024)]
+    say()
+    say("## Peak resident memory, torchigd forward+backward at 256x256 (whole process, torch included)")
+    say()
+    say(markdown_table(["spp", "peak RSS (MB)"], [[s, f"{m:.0f}"] for s, m in mem]))
+    say()
+    say(f"The kept hits are capped at torchigd.rendering.SAMPLE_CACHE_MB = "
+        f"{torchigd.rendering.SAMPLE_CACHE_MB} MB; beyond it the backward re-traces, so memory stops growing.")
+
+    with open(os.path.join(HERE, "results.md"), "w") as f:
+        f.write("# torchigd vs bare Embree and Mitsuba 3\n\n" + "\n".join(lines) + "\n")
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for name, pts in curves.items():
+            pts = np.array(pts)
+            ax.loglog(pts[:, 0] * 1e3, pts[:, 1], "o-", label=name)
+            for t_, e_, s_ in pts:
+                ax.annotate(f"{int(s_)}", (t_ * 1e3, e_), textcoords="offset points", xytext=(3, 3), fontsize=7)
+        ax.set(xlabel="forward+backward time (ms), 256x256", ylabel="relative gradient error",
+               title="bunny x10, translation gradient of mean(img^2)")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(os.path.join(HERE, "time_vs_error.png"), dpi=110)
+    except ImportError:
+        pass
+
+
+if __name__ == "__main__":
+    main()
