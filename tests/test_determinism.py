@@ -1,6 +1,5 @@
 """Same seed, same bits: across calls, thread counts and interleaved renders."""
 import numpy as np
-import pytest
 import torch
 
 import torchigd

@@ -9,7 +9,6 @@ evaluate R(t; t0) away from t0 (used by gradcheck).
 """
 from __future__ import annotations
 
-import math
 import warnings
 
 import numpy as np
