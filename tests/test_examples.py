@@ -43,3 +43,18 @@ def test_gradient_image_example(tmp_path):
     assert "relative L1 error" in out.stdout
     for name in ("gradient_image.png", "gradient_ours.exr", "gradient_fd.exr", "gradient_diff.exr"):
         assert (tmp_path / name).exists()
+
+
+def test_readme_snippet_runs_and_fits():
+    """The README's code block, as written, recovers the rotation it hides."""
+    readme = open(os.path.join(EXAMPLES, "..", "README.md")).read()
+    code = readme.split("```python", 1)[1].split("```", 1)[0]
+    cwd = os.getcwd()
+    os.chdir(os.path.join(EXAMPLES, ".."))
+    try:
+        scope = {}
+        exec(compile(code, "README.md", "exec"), scope)
+    finally:
+        os.chdir(cwd)
+    r = scope["r"].detach()
+    assert abs(float(r[1]) - 0.3) < 0.03 and float(r.norm()) < 0.35
