@@ -163,17 +163,24 @@ PYBIND11_MODULE(_tracer, m) {
         .def_property_readonly("bytes", &SampleCache::bytes);
 
     // cache_bytes > 0: also return a SampleCache of the hits (up to that many bytes) for the backward
+    // float32: the image comes back as float32 (accumulated in float64 all the same)
     m.def("render_image", [=](std::vector<std::shared_ptr<MeshBVH>> meshes, const Settings& s, const ParamSet& p,
-                              size_t cache_bytes) {
+                              size_t cache_bytes, bool float32) {
         check_mesh_count(meshes, p);
         std::shared_ptr<SampleCache> cache;
-        auto img = run_released([&](const Poll& poll) {
+        const std::vector<py::ssize_t> shape{s.intr.height, s.intr.width, 3};
+        py::array img = float32 ? py::array(py::array_t<float>(shape)) : py::array(py::array_t<double>(shape));
+        ImageOut out;
+        if (float32) out.f32 = static_cast<float*>(img.mutable_data());
+        else out.f64 = static_cast<double*>(img.mutable_data());
+        run_released([&](const Poll& poll) {
             Integrator integrator(meshes, s, p);
             if (cache_bytes > 0) cache = std::make_shared<SampleCache>(integrator.num_bands(), cache_bytes);
-            return integrator.image(poll, cache.get());
+            integrator.image(poll, cache.get(), out);
+            return 0;
         });
-        return py::make_tuple(to_image(img, s), cache);
-    }, py::arg("meshes"), py::arg("settings"), py::arg("params"), py::arg("cache_bytes") = 0);
+        return py::make_tuple(img, cache);
+    }, py::arg("meshes"), py::arg("settings"), py::arg("params"), py::arg("cache_bytes") = 0, py::arg("float32") = false);
     m.def("render_tangent", [=](std::vector<std::shared_ptr<MeshBVH>> meshes, const Settings& s, const ParamSet& p,
                                 const ParamSet& d, std::shared_ptr<SampleCache> cache) {
         check_mesh_count(meshes, p);

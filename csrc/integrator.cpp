@@ -54,11 +54,12 @@ int Integrator::num_bands() const {
     return (rows + kBandRows - 1) / kBandRows;
 }
 
-void Integrator::splat_bands(std::vector<double>& img, const std::function<void(int, const ImageView&)>& f,
-                             const Poll& poll) const {
-    // Each band splats into a private strip (its rows plus the filter's reach),
-    // then the strips are added in band order: no locks, no barrier between
-    // bands, and every pixel's sum has the same order on any thread count.
+void Integrator::splat_bands(const double base[3], const std::function<void(int, const ImageView&)>& f,
+                             const Poll& poll, ImageOut out) const {
+    // Each band splats into a private strip (its rows plus the filter's reach);
+    // every pixel is then base + the strips that cover it, added in band
+    // order: no locks, no barrier between bands, and the same sum on any
+    // thread count.
     const int n = num_bands(), W = s_.intr.width, H = s_.intr.height;
     std::vector<ImageView> strips(n);
     std::vector<std::vector<double>> storage(n);
@@ -75,9 +76,20 @@ void Integrator::splat_bands(std::vector<double>& img, const std::function<void(
             f(k, strips[k]);
         },
         poll);
-    for (int k = 0; k < n; ++k) {
-        double* dst = img.data() + static_cast<size_t>(strips[k].row0) * W * 3;
-        for (size_t i = 0; i < storage[k].size(); ++i) dst[i] += storage[k][i];
+    const size_t row_len = static_cast<size_t>(W) * 3;
+    int first = 0;  // first band that may cover the row
+    std::vector<double> acc(row_len);
+    for (int row = 0; row < H; ++row) {
+        while (first < n && strips[first].row1 <= row) ++first;
+        for (size_t i = 0; i < row_len; ++i) acc[i] = base[i % 3];
+        for (int k = first; k < n && strips[k].row0 <= row; ++k) {
+            if (row >= strips[k].row1) continue;
+            const double* src = strips[k].pixel(row, 0);
+            for (size_t i = 0; i < row_len; ++i) acc[i] += src[i];
+        }
+        if (out.f64) std::copy(acc.begin(), acc.end(), out.f64 + row * row_len);
+        if (out.f32)
+            for (size_t i = 0; i < row_len; ++i) out.f32[row * row_len + i] = static_cast<float>(acc[i]);
     }
 }
 
@@ -204,11 +216,12 @@ void Integrator::band_hits(int band, const SampleCache* cache, Consume&& consume
     }
 }
 
-std::vector<double> Integrator::image(const Poll& poll, SampleCache* keep) const {
-    std::vector<double> img = background_image(s_);
+void Integrator::image(const Poll& poll, SampleCache* keep, ImageOut out) const {
     const double w = 1.0 / s_.spp;
+    // Misses contribute W (b - b) = 0: the constant background is a control
+    // variate (see background_image).
     splat_bands(
-        img,
+        s_.background,
         [&](int band, const ImageView& strip) {
             HitList hits;
             bool keeping = keep != nullptr;
@@ -226,21 +239,21 @@ std::vector<double> Integrator::image(const Poll& poll, SampleCache* keep) const
             });
             if (keeping) keep->keep(band, std::move(hits));
         },
-        poll);
-    return img;
+        poll, out);
 }
 
 std::vector<double> Integrator::tangent(const ParamSet& d, const Poll& poll, const SampleCache* cache) const {
-    std::vector<double> img(static_cast<size_t>(s_.intr.width) * s_.intr.height * 3, 0.0);
+    std::vector<double> img(static_cast<size_t>(s_.intr.width) * s_.intr.height * 3);
     const double w = 1.0 / s_.spp;
+    const double zero[3] = {0, 0, 0};
     splat_bands(
-        img,
+        zero,
         [&](int band, const ImageView& strip) {
             band_hits(band, cache, [&](const HitRecord& r) {
                 splat_tangent(evaluate_sample(r, s_, p_, true), r, s_, p_, d, w, strip);
             });
         },
-        poll);
+        poll, ImageOut{img.data(), nullptr});
     return img;
 }
 

@@ -15,6 +15,12 @@
 
 namespace tigd {
 
+// Where an image goes: float64 or float32, H*W*3, written whole.
+struct ImageOut {
+    double* f64 = nullptr;
+    float* f32 = nullptr;
+};
+
 // Per-hit state of one packet between the primary and the shadow rays.
 struct PacketScratch {
     HitRecord rec[16];
@@ -27,8 +33,8 @@ class Integrator {
     Integrator(const std::vector<std::shared_ptr<MeshBVH>>& meshes, const Settings& settings, const ParamSet& params);
 
     int num_bands() const;
-    // H*W*3 image; with `keep`, the hits are also offered to it for a later backward.
-    std::vector<double> image(const Poll& poll, SampleCache* keep = nullptr) const;
+    // The H*W*3 image into `out`; with `keep`, the hits are also offered to it for a later backward.
+    void image(const Poll& poll, SampleCache* keep, ImageOut out) const;
     // With `cache`, bands it holds are not traced again.
     std::vector<double> tangent(const ParamSet& direction, const Poll& poll, const SampleCache* cache = nullptr) const;
     ParamSet gradient(const double* grad_image, const Poll& poll, const SampleCache* cache = nullptr) const;
@@ -48,9 +54,10 @@ class Integrator {
     // Calls consume(hit) for the hits of a band: from the cache when it holds them.
     template <class Consume>
     void band_hits(int band, const SampleCache* cache, Consume&& consume) const;
-    // Runs f(band, strip) over all bands in parallel and adds the strips into img.
-    void splat_bands(std::vector<double>& img, const std::function<void(int, const ImageView&)>& f,
-                     const Poll& poll) const;
+    // Runs f(band, strip) over all bands in parallel, then writes base + the
+    // strips (added in band order) to `out`.
+    void splat_bands(const double base[3], const std::function<void(int, const ImageView&)>& f, const Poll& poll,
+                     ImageOut out) const;
 
     Settings s_;
     ParamSet p_;

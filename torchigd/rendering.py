@@ -83,9 +83,9 @@ class _Retrace:
         self.bvhs, self.settings = bvhs, settings
         self.cache = None
 
-    def image(self, p, keep=False):
+    def image(self, p, keep=False, float32=False):
         budget = int(SAMPLE_CACHE_MB * 2**20) if keep else 0
-        img, self.cache = _tracer().render_image(self.bvhs, self.settings, p, budget)
+        img, self.cache = _tracer().render_image(self.bvhs, self.settings, p, budget, float32)
         return img
 
     def gradient(self, p, g):
@@ -101,8 +101,9 @@ class _Stored:
     def __init__(self, records, settings):
         self.records, self.settings = records, settings
 
-    def image(self, p, keep=False):
-        return _tracer().shade_image(self.records, self.settings, p)
+    def image(self, p, keep=False, float32=False):
+        img = _tracer().shade_image(self.records, self.settings, p)
+        return img.astype(np.float32) if float32 else img
 
     def gradient(self, p, g):
         return _tracer().shade_gradient(self.records, self.settings, p, g)
@@ -119,13 +120,15 @@ class _EstimatorFunction(torch.autograd.Function):
     (R, t, albedo, light_pos, light_I, cam_R, cam_t) -> (H, W, 3) image."""
 
     @staticmethod
-    def forward(ctx, samples, box_filter, *tensors):
+    def forward(ctx, samples, box_filter, float32, *tensors):
+        """float32: return the image in float32 (accumulated in float64 all the same)."""
         ctx.samples = samples
         ctx.box_filter = box_filter
+        ctx.out_dtype = torch.float32 if float32 else F64
         ctx.save_for_backward(*tensors)
         ctx.save_for_forward(*tensors)
-        may_differentiate = any(ctx.needs_input_grad[2:]) or _forward_ad_active()
-        return torch.from_numpy(samples.image(_paramset(tensors), keep=may_differentiate))
+        may_differentiate = any(ctx.needs_input_grad[3:]) or _forward_ad_active()
+        return torch.from_numpy(samples.image(_paramset(tensors), keep=may_differentiate, float32=float32))
 
     @staticmethod
     def backward(ctx, grad_image):
@@ -138,15 +141,15 @@ class _EstimatorFunction(torch.autograd.Function):
         for k in _GRAD_KEYS:
             if not np.all(np.isfinite(grads[k])):
                 raise ValueError(f"params: the gradient of {k} overflowed float64 (scene values too extreme)")
-        out = [torch.from_numpy(grads[k]) if need else None for k, need in zip(_GRAD_KEYS, ctx.needs_input_grad[2:])]
-        return (None, None, *out)
+        out = [torch.from_numpy(grads[k]) if need else None for k, need in zip(_GRAD_KEYS, ctx.needs_input_grad[3:])]
+        return (None, None, None, *out)
 
     @staticmethod
-    def jvp(ctx, _samples, _box, *tangents):
+    def jvp(ctx, _samples, _box, _float32, *tangents):
         tensors = ctx.saved_tensors
         _warn_box(ctx.box_filter)
         d = _paramset(_tangents(tangents, tensors))
-        return torch.from_numpy(ctx.samples.tangent(_paramset(tensors), d))
+        return torch.from_numpy(ctx.samples.tangent(_paramset(tensors), d)).to(ctx.out_dtype)
 
 
 def _forward_ad_active() -> bool:
@@ -205,7 +208,8 @@ def render(meshes, cam, params=None, *, lights=(), spp=16, seed=0, filter="gauss
 
     def one(p):
         r = resolve(p, meshes, lights, cam)
-        return _finish(_EstimatorFunction.apply(_Retrace(bvhs, settings), filter == "box", *r.tensors()), r)
+        return _finish(_EstimatorFunction.apply(_Retrace(bvhs, settings), filter == "box", r.dtype == torch.float32,
+                                                *r.tensors()), r)
 
     return _over_batch(one, params, meshes, lights)
 
@@ -274,7 +278,8 @@ def shade(samples: Samples, params=None) -> torch.Tensor:
 
     def one(p):
         r = resolve(p, samples.meshes, samples.lights, samples.camera)
-        return _finish(_EstimatorFunction.apply(stored, samples.filter == "box", *r.tensors()), r)
+        return _finish(_EstimatorFunction.apply(stored, samples.filter == "box", r.dtype == torch.float32,
+                                                *r.tensors()), r)
 
     return _over_batch(one, params, samples.meshes, samples.lights)
 
