@@ -68,19 +68,27 @@ struct ImageView {
     double* pixel(int row, int col) const { return data + 3 * (static_cast<size_t>(row - row0) * width + col); }
 };
 
-// Adds W_j * value_c to every pixel j of `img` the filter reaches.
-inline void splat_rgb(const Footprint& fp, const double value[3], const ImageView& img) {
+// Calls f(row, col, w, dw/du, dw/dv) for every pixel of the footprint with
+// row in [row0, row1) and col in [0, width).
+template <class F>
+inline void for_each_tap(const Footprint& fp, int row0, int row1, int width, F&& f) {
     for (int iy = 0; iy < fp.y.count; ++iy) {
         const int row = fp.y.first + iy;
-        if (row < img.row0 || row >= img.row1) continue;
+        if (row < row0 || row >= row1) continue;
         for (int ix = 0; ix < fp.x.count; ++ix) {
             const int col = fp.x.first + ix;
-            if (col < 0 || col >= img.width) continue;
-            const double wgt = fp.y.w[iy] * fp.x.w[ix];
-            double* px = img.pixel(row, col);
-            for (int c = 0; c < 3; ++c) px[c] += wgt * value[c];
+            if (col < 0 || col >= width) continue;
+            f(row, col, fp.y.w[iy] * fp.x.w[ix], fp.y.w[iy] * fp.x.dw[ix], fp.y.dw[iy] * fp.x.w[ix]);
         }
     }
+}
+
+// Adds W_j * value_c to every pixel j of `img` the filter reaches.
+inline void splat_rgb(const Footprint& fp, const double value[3], const ImageView& img) {
+    for_each_tap(fp, img.row0, img.row1, img.width, [&](int row, int col, double w, double, double) {
+        double* px = img.pixel(row, col);
+        for (int c = 0; c < 3; ++c) px[c] += w * value[c];
+    });
 }
 
 inline void splat_primal(const SampleEval& e, const Settings& s, double weight, const ImageView& img) {
@@ -98,19 +106,10 @@ inline void accumulate_gradient(const SampleEval& e, const HitRecord& r, const S
     const Footprint fp(s.filter, e.proj);
     // G_c = sum_j g_jc W_j and its derivative with respect to the image position
     double G[3] = {0, 0, 0}, Gu[3] = {0, 0, 0}, Gv[3] = {0, 0, 0};
-    for (int iy = 0; iy < fp.y.count; ++iy) {
-        const int row = fp.y.first + iy;
-        if (row < 0 || row >= H) continue;
-        for (int ix = 0; ix < fp.x.count; ++ix) {
-            const int col = fp.x.first + ix;
-            if (col < 0 || col >= W) continue;
-            const double* g = grad_img + 3 * (static_cast<size_t>(row) * W + col);
-            const double w = fp.y.w[iy] * fp.x.w[ix];
-            const double wu = fp.y.w[iy] * fp.x.dw[ix];
-            const double wv = fp.y.dw[iy] * fp.x.w[ix];
-            for (int c = 0; c < 3; ++c) { G[c] += g[c] * w; Gu[c] += g[c] * wu; Gv[c] += g[c] * wv; }
-        }
-    }
+    for_each_tap(fp, 0, H, W, [&](int row, int col, double w, double wu, double wv) {
+        const double* g = grad_img + 3 * (static_cast<size_t>(row) * W + col);
+        for (int c = 0; c < 3; ++c) { G[c] += g[c] * w; Gu[c] += g[c] * wu; Gv[c] += g[c] * wv; }
+    });
     const double k = weight * e.jr;
     double A[3], total = 0, ds_du = 0, ds_dv = 0;  // A_c = d s / d L_c
     for (int c = 0; c < 3; ++c) {
@@ -192,21 +191,14 @@ inline void splat_tangent(const SampleEval& e, const HitRecord& r, const Setting
     }
     const Footprint fp(s.filter, pr);
     const double k = weight * e.jr;
-    for (int iy = 0; iy < fp.y.count; ++iy) {
-        const int row = fp.y.first + iy;
-        if (row < img.row0 || row >= img.row1) continue;
-        for (int ix = 0; ix < fp.x.count; ++ix) {
-            const int col = fp.x.first + ix;
-            if (col < 0 || col >= img.width) continue;
-            const double w = fp.y.w[iy] * fp.x.w[ix];
-            const double dw = fp.y.w[iy] * fp.x.dw[ix] * du + fp.y.dw[iy] * fp.x.w[ix] * dv;
-            double* px = img.pixel(row, col);
-            for (int c = 0; c < 3; ++c) {
-                const double lmb = e.L[c] - s.background[c];
-                px[c] += k * (dw * lmb + w * dL[c] + w * lmb * dlogJ);
-            }
+    for_each_tap(fp, img.row0, img.row1, img.width, [&](int row, int col, double w, double wu, double wv) {
+        const double dw = wu * du + wv * dv;
+        double* px = img.pixel(row, col);
+        for (int c = 0; c < 3; ++c) {
+            const double lmb = e.L[c] - s.background[c];
+            px[c] += k * (dw * lmb + w * dL[c] + w * lmb * dlogJ);
         }
-    }
+    });
 }
 
 }  // namespace tigd
