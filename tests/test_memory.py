@@ -14,7 +14,7 @@ SCRIPT = textwrap.dedent("""
     s = trimesh.creation.icosphere(subdivisions=4)
     mesh = torchigd.Mesh(s.vertices, s.faces)
     cam = torchigd.Camera.look_at(eye=(0, 0, 4), target=(0, 0, 0), fov=40, width=96, height=96)
-    t = torch.zeros(3, requires_grad=True)
+    t = torch.zeros(int(sys.argv[2]), 3, requires_grad=True) if len(sys.argv) > 2 else torch.zeros(3, requires_grad=True)
     img = torchigd.render(mesh, cam, {"translation": t}, lights=[torchigd.PointLight((2, 3, 4), 30.0)],
                           spp=int(sys.argv[1]))
     img.sum().backward()
@@ -22,8 +22,9 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
-def _peak_mb(spp):
-    out = subprocess.run([sys.executable, "-c", SCRIPT, str(spp)], capture_output=True, text=True, check=True)
+def _peak_mb(spp, batch=None):
+    args = [str(spp)] + ([str(batch)] if batch else [])
+    out = subprocess.run([sys.executable, "-c", SCRIPT, *args], capture_output=True, text=True, check=True)
     return float(out.stdout.strip().splitlines()[-1])
 
 
@@ -32,6 +33,12 @@ def test_peak_memory_bounded_whatever_the_spp():
     # at 4096 spp the sphere's hits would take ~1 GB as records; 1024 spp already fills the cache budget
     assert high - low < rendering.SAMPLE_CACHE_MB + 40, (low, high)
     assert abs(higher - high) < 40, (high, higher)
+
+
+def test_batch_shares_the_cache_budget():
+    single, batch = _peak_mb(1024), _peak_mb(1024, batch=4)
+    # four elements, each of which alone would fill the budget: they split it
+    assert batch - single < 40, (single, batch)
 
 
 def test_cached_and_retraced_backward_agree_bit_for_bit(sphere, monkeypatch):

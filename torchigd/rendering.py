@@ -79,12 +79,13 @@ class _Retrace:
     hits (up to SAMPLE_CACHE_MB) when a backward or jvp may follow; the rest
     are re-traced with the same seed."""
 
-    def __init__(self, bvhs, settings):
+    def __init__(self, bvhs, settings, cache_share=1.0):
         self.bvhs, self.settings = bvhs, settings
+        self.cache_share = cache_share  # of SAMPLE_CACHE_MB: the elements of a batch split it
         self.cache = None
 
     def image(self, p, keep=False, float32=False):
-        budget = int(SAMPLE_CACHE_MB * 2**20) if keep else 0
+        budget = int(SAMPLE_CACHE_MB * 2**20 * self.cache_share) if keep else 0
         img, self.cache = _tracer().render_image(self.bvhs, self.settings, p, budget, float32)
         return img
 
@@ -206,21 +207,21 @@ def render(meshes, cam, params=None, *, lights=(), spp=16, seed=0, filter="gauss
     settings = _settings(meshes, cam, spp, seed, filter, background, threads)
     bvhs = [m.bvh for m in meshes]
 
-    def one(p):
+    def one(p, batch_size):
         r = resolve(p, meshes, lights, cam)
-        return _finish(_EstimatorFunction.apply(_Retrace(bvhs, settings), filter == "box", r.dtype == torch.float32,
-                                                *r.tensors()), r)
+        samples = _Retrace(bvhs, settings, cache_share=1.0 / batch_size)
+        return _finish(_EstimatorFunction.apply(samples, filter == "box", r.dtype == torch.float32, *r.tensors()), r)
 
     return _over_batch(one, params, meshes, lights)
 
 
 def _over_batch(one, params, meshes, lights):
-    """one(params) for unbatched params; stacked over the batch otherwise. The
-    meshes' BVHs are shared and each element uses all cores."""
+    """one(params, batch_size) for unbatched params; stacked over the batch
+    otherwise. The meshes' BVHs are shared and each element uses all cores."""
     B, items = split_batch(params, len(meshes), len(lights))
     if B is None:
-        return one(items[0])
-    return torch.stack([one(p) for p in items])
+        return one(items[0], 1)
+    return torch.stack([one(p, B) for p in items])
 
 
 class Samples:
@@ -276,7 +277,7 @@ def shade(samples: Samples, params=None) -> torch.Tensor:
         raise TypeError(f"samples: expected the result of torchigd.trace, got {type(samples).__name__}")
     stored = _Stored(samples.records, samples.settings)
 
-    def one(p):
+    def one(p, _batch_size):
         r = resolve(p, samples.meshes, samples.lights, samples.camera)
         return _finish(_EstimatorFunction.apply(stored, samples.filter == "box", r.dtype == torch.float32,
                                                 *r.tensors()), r)
