@@ -47,7 +47,10 @@ def test_gradcheck_each_parameter(ellipsoid, key):
     def f(value):
         return torchigd.shade(samples, {**base, key: value})
 
-    assert gradcheck(f, (PARAMS[key].clone().requires_grad_(True),), check_forward_ad=True)
+    value = PARAMS[key].clone().requires_grad_(True)
+    f(value).sum().backward()
+    assert value.grad.abs().sum() > 0, f"the image does not depend on params[{key!r}]"
+    assert gradcheck(f, (value.detach().clone().requires_grad_(True),), check_forward_ad=True)
 
 
 def test_gradcheck_all_parameters_together(ellipsoid):
@@ -103,6 +106,17 @@ def test_finite_differences(ellipsoid, key, direction):
     ok, diff, se = agree(grads, fds)
     print(f"{key} {direction}: interior {grads.mean():.4f}, FD {fds.mean():.4f}")
     assert ok, (grads, fds, diff, se)
+
+
+@pytest.mark.parametrize("key", ["albedo", "light_intensity", "light_position"])
+def test_shading_params_replace_the_scene_values(ellipsoid, key):
+    cam, lights = _view(16)
+    base = torchigd.render(ellipsoid, cam, {}, lights=lights, spp=2)
+    same = {"albedo": torch.tensor(ellipsoid.albedo), "light_intensity": torch.tensor(
+        np.stack([l.intensity for l in lights])), "light_position": torch.tensor(np.stack([l.position for l in lights]))}
+    torch.testing.assert_close(torchigd.render(ellipsoid, cam, {key: same[key]}, lights=lights, spp=2), base.double())
+    changed = torchigd.render(ellipsoid, cam, {key: same[key] * 1.5}, lights=lights, spp=2)
+    assert not torch.allclose(changed, base.double())
 
 
 def test_albedo_and_light_intensity_are_linear(ellipsoid):

@@ -153,6 +153,8 @@ def resolve(params, meshes, lights, camera) -> Resolved:
         R = torch.eye(3, dtype=F64).repeat(M, 1, 1)
     if "albedo" in cpu:
         albedo = _per_item(cpu["albedo"], "albedo", M, "mesh(es)")
+        if bool((albedo.detach() < 0).any()):
+            raise ValueError("params['albedo']: must be non-negative")
     else:
         albedo = torch.as_tensor(np.stack([m.albedo for m in meshes]), dtype=F64)
 
@@ -164,8 +166,6 @@ def resolve(params, meshes, lights, camera) -> Resolved:
         light_I = _per_item(cpu["light_intensity"], "light_intensity", L, "light(s)", allow_scalar_rows=True)
         if bool((light_I.detach() < 0).any()):
             raise ValueError("params['light_intensity']: must be non-negative")
-    if "albedo" in cpu and bool((albedo.detach() < 0).any()):
-        raise ValueError("params['albedo']: must be non-negative")
     else:
         light_I = torch.as_tensor(np.array([l.intensity for l in lights]).reshape(L, 3), dtype=F64)
 
