@@ -107,14 +107,17 @@ PYBIND11_MODULE(_tracer, m) {
                  return std::make_shared<MeshBVH>(vertices.data(), nv, faces.data(), nf);
              }),
              py::arg("vertices"), py::arg("faces"))
-        .def_property_readonly("num_faces", &MeshBVH::num_faces);
+        .def_property_readonly("num_faces", &MeshBVH::num_faces)
+        .def_property_readonly("num_edges", [](const MeshBVH& m) { return m.edges().size(); })
+        .def_property_readonly("is_convex", [](const MeshBVH& m) { return m.edges().convex; },
+                               "closed, connected and convex: cannot occlude or shadow itself");
     m.def("live_bvh_count", &MeshBVH::live_count, "mesh BVHs alive in the process");
     m.def("device_alive", &Device::alive, "whether the shared Embree device exists");
 
     py::class_<Settings>(m, "Settings")
         .def(py::init([](int width, int height, double fx, double fy, double cx, double cy, int filter, int spp,
                          uint64_t seed, DArray background, DArray pivots, double light_rmin, double ray_eps,
-                         double grazing_cos, int threads) {
+                         double grazing_cos, int threads, bool primary_edges, bool shadow_edges, double edge_spp) {
                  Settings s;
                  s.intr = Intrinsics{width, height, fx, fy, cx, cy};
                  s.filter = Filter::make(filter);
@@ -126,11 +129,15 @@ PYBIND11_MODULE(_tracer, m) {
                  s.ray_eps = ray_eps;
                  s.grazing_cos = grazing_cos;
                  s.threads = threads;
+                 s.primary_edges = primary_edges;
+                 s.shadow_edges = shadow_edges;
+                 s.edge_spp = edge_spp;
                  return s;
              }),
              py::arg("width"), py::arg("height"), py::arg("fx"), py::arg("fy"), py::arg("cx"), py::arg("cy"),
              py::arg("filter"), py::arg("spp"), py::arg("seed"), py::arg("background"), py::arg("pivots"),
-             py::arg("light_rmin"), py::arg("ray_eps"), py::arg("grazing_cos"), py::arg("threads"))
+             py::arg("light_rmin"), py::arg("ray_eps"), py::arg("grazing_cos"), py::arg("threads"),
+             py::arg("primary_edges") = false, py::arg("shadow_edges") = false, py::arg("edge_spp") = 4.0)
         .def_property_readonly("band", [](const Settings& s) { return s.filter.band(); });
 
     py::class_<ParamSet>(m, "ParamSet")
@@ -199,6 +206,14 @@ PYBIND11_MODULE(_tracer, m) {
         Records r;
         r.recs = run_released([&](const Poll& poll) { return Integrator(meshes, s, p).records(poll); });
         return r;
+    });
+    m.def("edge_counts", [=](std::vector<std::shared_ptr<MeshBVH>> meshes, const Settings& s, const ParamSet& p) {
+        check_mesh_count(meshes, p);
+        const EdgeCounts c = run_released([&](const Poll& poll) { return Integrator(meshes, s, p).edge_counts(poll); });
+        py::dict d;
+        d["primary_edges"] = c.primary_edges; d["primary_samples"] = c.primary_samples; d["primary_kept"] = c.primary_kept;
+        d["shadow_edges"] = c.shadow_edges; d["shadow_samples"] = c.shadow_samples; d["shadow_kept"] = c.shadow_kept;
+        return d;
     });
     m.def("trace_rays_only", [=](std::vector<std::shared_ptr<MeshBVH>> meshes, const Settings& s, const ParamSet& p) {
         check_mesh_count(meshes, p);

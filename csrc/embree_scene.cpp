@@ -95,6 +95,11 @@ void MeshBVH::surface(uint32_t f, double b1, double b2, Vec3& point, Vec3& norma
     normal = cross(b - a, c - a);
 }
 
+const MeshEdges& MeshBVH::edges() const {
+    std::call_once(edges_once_, [this] { edges_ = build_mesh_edges(vertices_, faces_); });
+    return edges_;
+}
+
 TopLevel::TopLevel(const std::vector<std::shared_ptr<MeshBVH>>& meshes, const ParamSet& params,
                    const std::vector<double>& pivots)
     : meshes_(meshes), device_(Device::shared()) {

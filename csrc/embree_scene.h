@@ -8,10 +8,12 @@
 
 #include <cstdint>
 #include <memory>
+#include <mutex>
 #include <string>
 #include <vector>
 
 #include "linalg.h"
+#include "mesh_edges.h"
 #include "params.h"
 
 namespace tigd {
@@ -46,16 +48,21 @@ class MeshBVH {
     // Rest-frame point at barycentrics (b1, b2) of face f, and the face's
     // unnormalised normal (zero for a degenerate face).
     void surface(uint32_t f, double b1, double b2, Vec3& point, Vec3& normal) const;
+    Vec3 vertex(uint32_t i) const { return {vertices_[3 * i], vertices_[3 * i + 1], vertices_[3 * i + 2]}; }
+    const uint32_t* face(uint32_t f) const { return &faces_[3 * f]; }
+    // Edges and their faces; built on first use (only the boundary terms need them).
+    const MeshEdges& edges() const;
     const std::shared_ptr<Device>& device() const { return device_; }
     // BVHs alive in the process (leak checks).
     static int64_t live_count();
 
   private:
-    Vec3 vertex(uint32_t i) const { return {vertices_[3 * i], vertices_[3 * i + 1], vertices_[3 * i + 2]}; }
     std::shared_ptr<Device> device_;
     RTCScene scene_ = nullptr;
     std::vector<double> vertices_;
     std::vector<uint32_t> faces_;
+    mutable std::once_flag edges_once_;
+    mutable MeshEdges edges_;
 };
 
 // The scene of one render call: the meshes placed by their current poses.
@@ -68,6 +75,7 @@ class TopLevel {
     TopLevel& operator=(const TopLevel&) = delete;
     RTCScene scene() const { return scene_; }
     const MeshBVH& mesh(unsigned id) const { return *meshes_[id]; }
+    int num_meshes() const { return static_cast<int>(meshes_.size()); }
 
   private:
     std::vector<std::shared_ptr<MeshBVH>> meshes_;

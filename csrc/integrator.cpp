@@ -3,6 +3,8 @@
 #include <cmath>
 #include <limits>
 
+#include "boundary_terms.h"
+#include "hit_record.h"
 #include "ray_packet.h"
 #include "sample_eval.h"
 #include "sampler.h"
@@ -27,12 +29,6 @@ void make_primary_packet(const Settings& s, const Mat3& Rc, const Vec3& tc, cons
         dirs[i] = mul(Rc, camera_ray_dir(s.intr, us[i], vs[i]));
         set_hit_lane(rh, i, tc, dirs[i]);
     }
-}
-
-// Shadow-ray origin: off the surface by more than float32 rounding of the hit.
-Vec3 shadow_origin(const Settings& s, const Vec3& x, const Vec3& n) {
-    const double scale = std::max({std::fabs(x.x), std::fabs(x.y), std::fabs(x.z)});
-    return x + (s.ray_eps + 1e-5 * scale) * n;
 }
 
 std::vector<double> background_image(const Settings& s) {
@@ -115,18 +111,9 @@ void Integrator::trace_packet(const int* valid, const double* us, const double* 
         hit[i] = 0;
         if (!valid[i] || rh.hit.geomID[i] == RTC_INVALID_GEOMETRY_ID) continue;
         const unsigned m = rh.hit.instID[0][i];
-        const MeshBVH& mesh = top_->mesh(m);
-        const unsigned f = rh.hit.primID[i];
-        Vec3 x, n;
-        mesh.surface(f, rh.hit.u[i], rh.hit.v[i], x, n);
-        const double len = length(n);
-        if (!(len > 0) || !std::isfinite(len)) continue;  // degenerate face: treated as a miss
-        n = (1.0 / len) * n;
-        const Mat3 R = p_.mesh_R(static_cast<int>(m));
-        const Vec3 pivot = ParamSet::load_vec(&s_.pivots[3 * m]);
-        Vec3 nwi = mul(R, n);
-        if (dot(nwi, dirs[i]) > 0) { n = -n; nwi = -nwi; }  // geometric normal faces the camera
-        const Vec3 xwi = mul(R, x - pivot) + pivot + p_.mesh_t(static_cast<int>(m));
+        Vec3 xwi, nwi;
+        if (!make_hit_record(*top_, s_, p_, m, rh.hit.primID[i], rh.hit.u[i], rh.hit.v[i], dirs[i], rec[i], xwi, nwi))
+            continue;  // degenerate face: treated as a miss
         if (kStoreDensity) {  // evaluate_sample checks the projection of the others
             const Vec3 xc = mul_t(Rc, xwi - tc), nc = mul_t(Rc, nwi);
             const Projection pr = project(s_.intr, xc, nc, s_.grazing_cos);
@@ -134,10 +121,6 @@ void Integrator::trace_packet(const int* valid, const double* us, const double* 
             rec[i].logJ0 = log_area_jacobian(s_.intr, xc, nc, pr, s_.grazing_cos);
             if (!std::isfinite(rec[i].logJ0)) continue;
         }
-        rec[i].x_rest = x;
-        rec[i].n_rest = n;
-        rec[i].mesh = static_cast<int32_t>(m);
-        rec[i].visible = 0;
         xw[i] = xwi;
         nw[i] = nwi;
         hit[i] = -1;
@@ -254,6 +237,7 @@ std::vector<double> Integrator::tangent(const ParamSet& d, const Poll& poll, con
             });
         },
         poll, ImageOut{img.data(), nullptr});
+    if (s_.primary_edges || s_.shadow_edges) BoundaryTerms(*top_, s_, p_, poll).add_tangent(d, img.data());
     return img;
 }
 
@@ -275,8 +259,11 @@ ParamSet Integrator::gradient(const double* grad_image, const Poll& poll, const 
         poll);
     ParamSet total = zeros_like(p_);
     for (const ParamSet& g : partial) total.accumulate(g);  // fixed order: deterministic
+    if (s_.primary_edges || s_.shadow_edges) BoundaryTerms(*top_, s_, p_, poll).add_gradient(grad_image, total);
     return total;
 }
+
+EdgeCounts Integrator::edge_counts(const Poll& poll) const { return BoundaryTerms(*top_, s_, p_, poll).counts(); }
 
 std::vector<HitRecord> Integrator::records(const Poll& poll) const {
     const int n = num_bands();

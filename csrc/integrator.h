@@ -7,6 +7,7 @@
 #include <memory>
 #include <vector>
 
+#include "boundary_terms.h"
 #include "embree_scene.h"
 #include "params.h"
 #include "parallel.h"
@@ -39,6 +40,8 @@ class Integrator {
     std::vector<double> tangent(const ParamSet& direction, const Poll& poll, const SampleCache* cache = nullptr) const;
     ParamSet gradient(const double* grad_image, const Poll& poll, const SampleCache* cache = nullptr) const;
     std::vector<HitRecord> records(const Poll& poll) const;
+    // How many boundary edges and samples the backward would use (explain()).
+    EdgeCounts edge_counts(const Poll& poll) const;
     // Bare Embree cost: the same primary and shadow rays, no shading or splatting.
     int64_t rays_only(const Poll& poll) const;
 

@@ -67,6 +67,10 @@ struct Settings {
     double grazing_cos = 1e-3;   // clamp of the area Jacobian's cosine (camera.h)
     double ray_eps = 1e-6;       // shadow-ray offset along the normal
     int threads = 0;             // 0: all cores
+    // Boundary terms (boundary_terms.h), computed by the backward and jvp only.
+    bool primary_edges = false;  // occlusion boundaries seen from the camera
+    bool shadow_edges = false;   // shadow boundaries of the point lights
+    double edge_spp = 4;         // edge samples per pixel of (projected) edge length
 };
 
 // What the backward and shade() need of one traced sample that hit a mesh.

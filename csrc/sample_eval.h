@@ -12,6 +12,7 @@
 #include "filter.h"
 #include "linalg.h"
 #include "params.h"
+#include "point_motion.h"
 #include "shading.h"
 
 namespace tigd {
@@ -143,24 +144,7 @@ inline void accumulate_gradient(const SampleEval& e, const HitRecord& r, const S
         ds_dnw += kl * lt.dg_dn;
         for (int i = 0; i < 3; ++i) out.light_pos[3 * l + i] -= kl * lt.dg_dx[i];
     }
-    const Mat3 Rc = p.camera_R();
-    const Vec3 cam_dx = mul(Rc, ds_dxc);
-    ds_dxw += cam_dx;
-    ds_dnw += mul(Rc, ds_dnc);
-    for (int i = 0; i < 3; ++i) out.t[3 * m + i] += ds_dxw[i];
-    Mat3 dR;
-    add_outer(dR, ds_dxw, e.y);
-    add_outer(dR, ds_dnw, r.n_rest);
-    Mat3 dRc;
-    add_outer(dRc, e.xw - p.camera_t(), ds_dxc);
-    add_outer(dRc, e.nw, ds_dnc);
-    for (int i = 0; i < 3; ++i) {
-        out.cam_t[i] -= cam_dx[i];
-        for (int j = 0; j < 3; ++j) {
-            out.R[9 * m + 3 * i + j] += dR.m[i][j];
-            out.cam_R[3 * i + j] += dRc.m[i][j];
-        }
-    }
+    add_motion_gradient(p, m, e.y, r.n_rest, e.xw, e.nw, ds_dxw, ds_dnw, ds_dxc, ds_dnc, out);
 }
 
 // Forward mode: img += dR_j along the parameter tangent `d`.
@@ -168,12 +152,8 @@ inline void splat_tangent(const SampleEval& e, const HitRecord& r, const Setting
                           const ParamSet& d, double weight, const ImageView& img) {
     if (!e.valid) return;
     const int m = r.mesh;
-    const Vec3 dxw = mul(d.mesh_R(m), e.y) + d.mesh_t(m);
-    const Vec3 dnw = mul(d.mesh_R(m), r.n_rest);
-    const Mat3 Rc = p.camera_R();
-    const Mat3 dRc = d.camera_R();
-    const Vec3 dxc = mul_t(dRc, e.xw - p.camera_t()) + mul_t(Rc, dxw - d.camera_t());
-    const Vec3 dnc = mul_t(dRc, e.nw) + mul_t(Rc, dnw);
+    const PointMotion mo = point_motion(p, d, m, e.y, r.n_rest, e.xw, e.nw);
+    const Vec3 &dxw = mo.dxw, &dnw = mo.dnw, &dxc = mo.dxc, &dnc = mo.dnc;
     const Projection& pr = e.proj;
     const double du = pr.du[0] * dxc.x + pr.du[1] * dxc.y + pr.du[2] * dxc.z;
     const double dv = pr.dv[0] * dxc.x + pr.dv[1] * dxc.y + pr.dv[2] * dxc.z;

@@ -82,6 +82,15 @@ def positive_int(value, name: str, maximum: int | None = None) -> int:
     return int(value)
 
 
+def non_negative_float(value, name: str, maximum: float) -> float:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name}: expected a non-negative number, got {value!r}")
+    value = float(value)
+    if not (0 <= value <= maximum):
+        raise ValueError(f"{name}: expected a number in [0, {maximum}], got {value}")
+    return value
+
+
 def bounded(value, name: str, limit: float):
     """Raises ValueError when |value| exceeds `limit` anywhere (numpy or torch)."""
     if isinstance(value, torch.Tensor):

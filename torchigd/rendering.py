@@ -18,6 +18,7 @@ from . import _checks
 from .camera import Camera
 from .params import F64, Resolved, resolve, split_batch
 from .scene import as_light_list, as_mesh_list
+from .terms import check_terms, choose, differentiated
 
 FILTERS = {"box": 0, "tent": 1, "gaussian": 2}
 
@@ -37,7 +38,8 @@ def _tracer():
     return t
 
 
-def _settings(meshes, camera, spp, seed, filter, background, threads):
+def _settings(meshes, camera, spp, seed, filter, background, threads, choice=None, edge_spp=4.0):
+    """The C++ Settings; ``choice`` (a terms.TermChoice) switches the boundary terms on."""
     if not isinstance(camera, Camera):
         raise TypeError(f"cam: expected a torchigd.Camera, got {type(camera).__name__}")
     spp = _checks.positive_int(spp, "spp", _checks.MAX_SPP)
@@ -53,6 +55,8 @@ def _settings(meshes, camera, spp, seed, filter, background, threads):
         filter=FILTERS[filter], spp=spp, seed=int(seed) & (2**64 - 1), background=background,
         pivots=np.stack([m.pivot for m in meshes]), light_rmin=LIGHT_RMIN_REL * scale, ray_eps=RAY_EPS_REL * scale,
         grazing_cos=GRAZING_COS, threads=threads,
+        primary_edges=bool(choice and choice.primary), shadow_edges=bool(choice and choice.shadow),
+        edge_spp=float(edge_spp),
     )
 
 
@@ -184,7 +188,7 @@ def _finish(image: torch.Tensor, r: Resolved) -> torch.Tensor:
 
 
 def render(meshes, cam, params=None, *, lights=(), spp=16, seed=0, filter="gaussian", background=0.0,
-           threads=None) -> torch.Tensor:
+           threads=None, terms="auto", edge_spp=4.0) -> torch.Tensor:
     """Renders ``meshes`` seen by ``cam``; differentiable with respect to ``params``.
 
     Args:
@@ -197,6 +201,10 @@ def render(meshes, cam, params=None, *, lights=(), spp=16, seed=0, filter="gauss
         filter: "gaussian" (default, sigma 0.5 px, radius 2), "tent" (radius 1) or "box" (1 pixel).
         background: radiance of rays that hit nothing, scalar or RGB.
         threads: worker threads (default: all cores).
+        terms: gradient terms: "auto" (default: the boundary terms a scene needs, see
+            ``torchigd.explain``), "interior" (interior term only) or "all".
+        edge_spp: boundary-term samples per pixel of edge length (cost of the backward only;
+            the image does not depend on it).
 
     Returns:
         (H, W, 3) linear radiance, row 0 at the top, in the dtype and on the device of ``params``;
@@ -204,15 +212,26 @@ def render(meshes, cam, params=None, *, lights=(), spp=16, seed=0, filter="gauss
     """
     meshes = as_mesh_list(meshes)
     lights = as_light_list(lights)
-    settings = _settings(meshes, cam, spp, seed, filter, background, threads)
+    terms = check_terms(terms)
+    edge_spp = _checks.non_negative_float(edge_spp, "edge_spp", _checks.MAX_SPP)
+    _settings(meshes, cam, spp, seed, filter, background, threads)  # validates before any tracing
     bvhs = [m.bvh for m in meshes]
 
     def one(p, batch_size):
         r = resolve(p, meshes, lights, cam)
+        choice = choose_terms(terms, meshes, lights, r)
+        settings = _settings(meshes, cam, spp, seed, filter, background, threads, choice, edge_spp)
         samples = _Retrace(bvhs, settings, cache_share=1.0 / batch_size)
         return _finish(_EstimatorFunction.apply(samples, filter == "box", r.dtype == torch.float32, *r.tensors()), r)
 
     return _over_batch(one, params, meshes, lights)
+
+
+def choose_terms(terms, meshes, lights, r: Resolved):
+    """The boundary terms of one render: terms.choose on the resolved tensors."""
+    moving = {k for k, x in zip(_GRAD_KEYS, r.tensors()) if differentiated(x)}
+    arrays = [x.detach().numpy() for x in (r.R, r.t, r.light_pos)]
+    return choose(terms, meshes, lights, r.cam_t.detach().numpy(), arrays, moving)
 
 
 def _over_batch(one, params, meshes, lights):
@@ -270,7 +289,8 @@ def shade(samples: Samples, params=None) -> torch.Tensor:
     """Evaluates the traced samples at ``params``: METHOD.md's R(t; t0).
 
     At the traced params it equals ``render``; away from them the samples move
-    with their meshes (and the camera). Differentiable, including in float64,
+    with their meshes (and the camera). Its derivatives are the interior term
+    only (the boundary terms are not derivatives of R(t; t0)). Differentiable, including in float64,
     so ``torch.autograd.gradcheck`` can check the backward exactly.
     """
     if not isinstance(samples, Samples):

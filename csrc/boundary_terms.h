@@ -1,0 +1,63 @@
+// The boundary terms of METHOD.md section 4: what the interior term misses
+// where a moving silhouette hides a surface, or a moving shadow edge falls
+// on one. Both are integrals along image curves, estimated by sampling
+// points on mesh edges; they enter the backward and the jvp only (the image
+// itself is unchanged).
+//
+// Occlusion (front surface F hides B behind its silhouette, nu = outward
+// image normal of F's silhouette, v = image velocity):
+//     dI_j += -int W_j (L_B - b) ((v_F - v_B) . nu) ds
+// Shadow of light l (occluder edge point e, receiver point y on the lit
+// side; y moves with the shadow ray through e, y_R with the receiver):
+//     dI_j += int W_j dL_l ((v_shadow - v_R) . nu_lit) ds,  dL_l = rho/pi I_l g_l(y)
+#pragma once
+#include <vector>
+
+#include "embree_scene.h"
+#include "params.h"
+#include "parallel.h"
+
+namespace tigd {
+
+struct PrimaryEdgeSample {
+    double u = 0, v = 0;      // image point on the silhouette
+    double nu[2] = {0, 0};    // outward image normal of the front silhouette
+    double weight = 0;        // image arc length per sample
+    HitRecord front, back;    // the edge point (on F) and the surface just behind it
+};
+
+struct ShadowEdgeSample {
+    int light = 0, occluder = 0;
+    Vec3 e_rest;       // occluder edge point (rest frame)
+    Vec3 edge_rest;    // edge direction b - a (rest frame)
+    Vec3 inward_rest;  // from e toward the occluder's side of the edge (rest frame)
+    HitRecord receiver;  // lit side of the shadow edge, normal facing the camera
+    double weight = 0;   // 1 / (pdf * count), per unit of the edge parameter
+};
+
+struct EdgeCounts {
+    int64_t primary_edges = 0, primary_samples = 0, primary_kept = 0;
+    int64_t shadow_edges = 0, shadow_samples = 0, shadow_kept = 0;
+};
+
+class BoundaryTerms {
+  public:
+    // Samples the terms `s` asks for (s.primary_edges, s.shadow_edges) at the pose p.
+    BoundaryTerms(const TopLevel& top, const Settings& s, const ParamSet& p, const Poll& poll);
+    // out += d/dparams of sum_j,c grad_image[j,c] * (boundary part of dI_j,c)
+    void add_gradient(const double* grad_image, ParamSet& out) const;
+    // image (H*W*3) += boundary part of dI along the tangent d
+    void add_tangent(const ParamSet& d, double* image) const;
+    const EdgeCounts& counts() const { return counts_; }
+
+  private:
+    void sample_primary(const TopLevel& top, const Poll& poll);
+    void sample_shadows(const TopLevel& top, const Poll& poll);
+    const Settings& s_;
+    const ParamSet& p_;
+    std::vector<PrimaryEdgeSample> primary_;
+    std::vector<ShadowEdgeSample> shadow_;
+    EdgeCounts counts_;
+};
+
+}  // namespace tigd

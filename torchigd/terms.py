@@ -1,0 +1,126 @@
+"""Which gradient terms a scene needs (METHOD.md section 4), and why.
+
+The interior term is exact when nothing but the (constant) background lies
+behind a moving silhouette and no moving shadow edge falls on a visible
+surface. Two boundary terms cover the rest:
+
+- ``primary``: occlusion boundaries seen from the camera (an object in front
+  of a wall, two objects overlapping, a bunny's ear crossing its body);
+- ``shadow``: shadow edges of point lights on visible receivers.
+
+``terms="auto"`` turns each on only when the scene can have it, judged
+conservatively from bounding spheres and mesh convexity; ``"interior"`` and
+``"all"`` override the choice. ``explain`` reports the decision.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+TERMS = ("auto", "interior", "all")
+_MESH_POSE = ("R", "t")
+_CAMERA_POSE = ("cam_R", "cam_t")
+
+
+@dataclass
+class TermChoice:
+    primary: bool
+    shadow: bool
+    reasons: list = field(default_factory=list)
+
+    @property
+    def names(self) -> list:
+        return ["interior"] + [n for n, on in (("primary", self.primary), ("shadow", self.shadow)) if on]
+
+
+def check_terms(terms) -> str:
+    if not isinstance(terms, str) or terms not in TERMS:
+        raise ValueError(f"terms: expected one of {list(TERMS)}, got {terms!r}")
+    return terms
+
+
+def differentiated(tensor: torch.Tensor) -> bool:
+    """Whether a gradient (reverse or forward mode) will flow through ``tensor``."""
+    import torch.autograd.forward_ad as fwAD
+
+    if tensor.requires_grad:
+        return True
+    return getattr(fwAD, "_current_level", -1) >= 0 and fwAD.unpack_dual(tensor).tangent is not None
+
+
+def _spheres(meshes, R, t):
+    """World bounding spheres (centre, radius) of the meshes at their current poses."""
+    out = []
+    for m, Rm, tm in zip(meshes, R, t):
+        lo, hi = m.bounds()
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        world = (corners - m.pivot) @ Rm.T + m.pivot + tm
+        centre = world.mean(axis=0)
+        out.append((centre, float(np.linalg.norm(world - centre, axis=1).max())))
+    return out
+
+
+def overlap_seen_from(eye, a, b) -> bool:
+    """Whether spheres a and b can overlap as seen from the point ``eye`` (conservative)."""
+    (ca, ra), (cb, rb) = a, b
+    da, db = ca - eye, cb - eye
+    la, lb = float(np.linalg.norm(da)), float(np.linalg.norm(db))
+    if la <= ra or lb <= rb:
+        return True
+    cos = float(np.dot(da, db)) / (la * lb)
+    angle = math.acos(max(-1.0, min(1.0, cos)))
+    return angle < math.asin(min(1.0, ra / la)) + math.asin(min(1.0, rb / lb))
+
+
+def choose(terms, meshes, lights, cam_centre, tensors, moving) -> TermChoice:
+    """The terms to compute. ``tensors``: the resolved R, t, light_pos (numpy);
+    ``moving``: the set of resolved keys that are differentiated."""
+    if terms == "interior":
+        return TermChoice(False, False, ["terms='interior': boundary terms switched off"])
+    if terms == "all":
+        return TermChoice(True, bool(lights), ["terms='all': every boundary term computed"]
+                          + ([] if lights else ["no lights: no shadow edges"]))
+    R, t, light_pos = tensors
+    mesh_moves = any(k in moving for k in _MESH_POSE)
+    geometry_moves = mesh_moves or any(k in moving for k in _CAMERA_POSE)
+    lights_move = "light_pos" in moving
+    if not (geometry_moves or lights_move):
+        return TermChoice(False, False, ["no pose or light position is differentiated: boundaries do not move"])
+    spheres = _spheres(meshes, R, t)
+    concave = [i for i, m in enumerate(meshes) if not m.bvh.is_convex]
+    reasons = []
+
+    def pairs_seen_from(eye):
+        return [(i, j) for i in range(len(spheres)) for j in range(i + 1, len(spheres))
+                if overlap_seen_from(eye, spheres[i], spheres[j])]
+
+    primary = False
+    if geometry_moves:
+        overlaps = pairs_seen_from(cam_centre)
+        primary = bool(concave or overlaps)
+        reasons += [f"primary: mesh {i} is not convex, it can hide parts of itself" for i in concave]
+        reasons += [f"primary: meshes {i} and {j} can overlap in the view" for i, j in overlaps]
+        if not primary:
+            reasons.append("primary: off, only the constant background lies behind every silhouette "
+                           "(the interior term is exact there)")
+    else:
+        reasons.append("primary: off, no mesh or camera pose is differentiated")
+
+    shadow = False
+    if not lights:
+        reasons.append("shadow: off, no lights")
+    elif not (mesh_moves or lights_move):
+        reasons.append("shadow: off, only the camera moves (shadows stay on their receivers)")
+    else:
+        for li, p in enumerate(light_pos):
+            overlaps = pairs_seen_from(p)
+            if concave:
+                reasons += [f"shadow: light {li}, mesh {i} is not convex, it can shadow itself" for i in concave]
+            reasons += [f"shadow: light {li}, meshes {i} and {j} can shadow one another" for i, j in overlaps]
+            shadow = shadow or bool(concave or overlaps)
+        if not shadow:
+            reasons.append("shadow: off, no mesh can cast a shadow on another or on itself")
+    return TermChoice(primary, shadow, reasons)
