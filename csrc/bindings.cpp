@@ -110,7 +110,9 @@ PYBIND11_MODULE(_tracer, m) {
         .def_property_readonly("num_faces", &MeshBVH::num_faces)
         .def_property_readonly("num_edges", [](const MeshBVH& m) { return m.edges().size(); })
         .def_property_readonly("is_convex", [](const MeshBVH& m) { return m.edges().convex; },
-                               "closed, connected and convex: cannot occlude or shadow itself");
+                               "closed, connected and convex: cannot occlude or shadow itself")
+        .def_property_readonly("is_planar", [](const MeshBVH& m) { return m.edges().planar; },
+                               "all vertices in one plane: cannot occlude or shadow itself");
     m.def("live_bvh_count", &MeshBVH::live_count, "mesh BVHs alive in the process");
     m.def("device_alive", &Device::alive, "whether the shared Embree device exists");
 

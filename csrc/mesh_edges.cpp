@@ -34,6 +34,20 @@ double fold(const std::vector<double>& v, const std::vector<uint32_t>& faces, ui
     }
     return best;
 }
+bool is_planar(const std::vector<double>& v, const std::vector<uint32_t>& faces, double scale) {
+    Vec3 n, a;  // plane of the largest face
+    double best = 0;
+    for (size_t f = 0; 3 * f < faces.size(); ++f) {
+        const Vec3 p = vtx(v, faces[3 * f]);
+        const Vec3 c = cross(vtx(v, faces[3 * f + 1]) - p, vtx(v, faces[3 * f + 2]) - p);
+        if (length(c) > best) { best = length(c); n = c; a = p; }
+    }
+    if (!(best > 0)) return false;
+    n = (1.0 / best) * n;
+    for (size_t i = 0; 3 * i < v.size(); ++i)
+        if (std::fabs(dot(n, vtx(v, static_cast<uint32_t>(i)) - a)) > 1e-9 * scale) return false;
+    return true;
+}
 }  // namespace
 
 MeshEdges build_mesh_edges(const std::vector<double>& vertices, const std::vector<uint32_t>& faces) {
@@ -87,6 +101,7 @@ MeshEdges build_mesh_edges(const std::vector<double>& vertices, const std::vecto
     int64_t components = 0;
     for (size_t f = 0; f < nf; ++f) components += find_root(parent, static_cast<int64_t>(f)) == static_cast<int64_t>(f);
     out.convex = closed && oriented && locally_convex && components == 1;
+    out.planar = is_planar(vertices, faces, scale);
     return out;
 }
 

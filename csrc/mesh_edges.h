@@ -1,6 +1,7 @@
 // Edge topology of a triangle mesh, for the boundary terms: which two faces
 // meet at every edge, and whether the mesh is a closed convex surface (then
-// it cannot occlude or shadow itself, so scene analysis can skip it).
+// it cannot occlude or shadow itself, so scene analysis can skip it; so
+// can a planar mesh).
 #pragma once
 #include <cstdint>
 #include <vector>
@@ -13,6 +14,7 @@ struct MeshEdges {
     std::vector<uint32_t> vertex;  // 2 per edge
     std::vector<int64_t> face;     // 2 per edge; face[2e + 1] is kNone or kNonManifold when not a 2-face edge
     bool convex = false;           // closed, connected, consistently oriented, locally convex everywhere
+    bool planar = false;           // every vertex in one plane
     int64_t size() const { return static_cast<int64_t>(vertex.size() / 2); }
 };
 

@@ -90,7 +90,7 @@ def choose(terms, meshes, lights, cam_centre, tensors, moving) -> TermChoice:
     if not (geometry_moves or lights_move):
         return TermChoice(False, False, ["no pose or light position is differentiated: boundaries do not move"])
     spheres = _spheres(meshes, R, t)
-    concave = [i for i, m in enumerate(meshes) if not m.bvh.is_convex]
+    concave = [i for i, m in enumerate(meshes) if not (m.bvh.is_convex or m.bvh.is_planar)]
     reasons = []
 
     def pairs_seen_from(eye):

@@ -1,0 +1,129 @@
+"""Scenes where the interior term alone is not the whole derivative
+(METHOD.md section 4): something lies behind a moving silhouette, or a
+moving shadow falls on a visible surface. The tests, the benchmarks and the
+pose demo's --wall variant use them.
+
+Every scene is in units of the bunny's size (the bundled bunny centred and
+scaled to a bounding-box diagonal of 1) and names the parameter that moves.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import trimesh
+
+import torchigd
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+F64 = torch.float64
+
+
+@dataclass
+class Scene:
+    name: str
+    meshes: list
+    cam: torchigd.Camera
+    lights: list
+    key: str                 # the params key that moves
+    direction: torch.Tensor  # its tangent (same shape as params[key])
+    step: float              # finite-difference step along direction: about half a pixel of motion
+
+    def params(self, delta=0.0) -> dict:
+        """params with ``key`` at ``delta * direction``."""
+        return {self.key: delta * self.direction.clone()}
+
+
+def unit_bunny(albedo=(0.8, 0.75, 0.7)) -> torchigd.Mesh:
+    """The bundled bunny, centred at the origin, bounding-box diagonal 1 (y up)."""
+    raw = torchigd.Mesh.load(os.path.join(HERE, "data", "bunny.obj"))
+    lo, hi = raw.bounds()
+    v = (raw.vertices - (lo + hi) / 2) / float(np.linalg.norm(hi - lo))
+    return torchigd.Mesh(v, raw.faces, albedo=albedo)
+
+
+def sphere(radius, centre=(0, 0, 0), albedo=(0.7, 0.7, 0.8), subdivisions=4) -> torchigd.Mesh:
+    s = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
+    return torchigd.Mesh(s.vertices + np.asarray(centre, float), s.faces, albedo=albedo)
+
+
+def quad(centre, u, v, albedo=(0.6, 0.6, 0.6)) -> torchigd.Mesh:
+    """The rectangle centre +- u +- v (two triangles)."""
+    c, u, v = (np.asarray(x, float) for x in (centre, u, v))
+    return torchigd.Mesh(np.stack([c - u - v, c + u - v, c + u + v, c - u + v]), np.array([[0, 1, 2], [0, 2, 3]]),
+                         albedo=albedo)
+
+
+def _camera(size, eye=(0.0, 0.1, 2.4), target=(0.0, 0.0, 0.0), fov=30.0):
+    return torchigd.Camera.look_at(eye=eye, target=target, fov=fov, width=size, height=size)
+
+
+def _pixel(cam, distance):
+    return distance / cam.fx
+
+
+def wall(z=-0.45, half=2.0) -> torchigd.Mesh:
+    return quad((0, 0, z), (half, 0, 0), (0, half, 0), albedo=(0.55, 0.6, 0.65))
+
+
+def bunny_wall(size=64) -> Scene:
+    """The bunny in front of a lit wall, moving sideways; its shadow falls on the wall."""
+    cam = _camera(size)
+    light = torchigd.PointLight((0.8, 1.2, 2.0), 6.0)
+    d = torch.zeros(2, 3, dtype=F64)
+    d[0, 0] = 1.0
+    return Scene("bunny before a lit wall (bunny x)", [unit_bunny(), wall()], cam, [light], "translation", d,
+                 0.5 * _pixel(cam, 2.4))
+
+
+def sphere_floor(size=64, axis=1) -> Scene:
+    """A sphere resting just above a floor, lit from above: its shadow moves with it."""
+    cam = _camera(size, eye=(0.0, 0.9, 2.2), target=(0.0, -0.15, 0.0))
+    floor = quad((0, -0.36, 0), (2.0, 0, 0), (0, 0, 2.0), albedo=(0.6, 0.6, 0.55))
+    light = torchigd.PointLight((0.4, 1.6, 0.6), 6.0)
+    d = torch.zeros(2, 3, dtype=F64)
+    d[0, axis] = 1.0
+    return Scene(f"sphere above a floor with its shadow (sphere {'xyz'[axis]})", [sphere(0.3), floor], cam, [light],
+                 "translation", d, 0.5 * _pixel(cam, 2.4))
+
+
+def overlapping(size=64) -> Scene:
+    """Two meshes overlapping in the view, moving in different directions (black background)."""
+    cam = _camera(size)
+    a = sphere(0.32, centre=(-0.12, 0.0, 0.25), albedo=(0.8, 0.4, 0.3))
+    b = unit_bunny(albedo=(0.4, 0.7, 0.8))
+    light = torchigd.PointLight((1.0, 1.5, 2.5), 8.0)
+    d = torch.tensor([[1.0, 0.3, 0.0], [-0.5, 1.0, 0.0]], dtype=F64)
+    return Scene("two overlapping meshes moving apart (sphere +x, bunny +y)", [a, b], cam, [light], "translation", d,
+                 0.5 * _pixel(cam, 2.4))
+
+
+def bunny_self(size=64, motion="translation") -> Scene:
+    """The bunny seen from its side and above, so that its ears, head and body cross one another."""
+    cam = _camera(size, eye=(2.0, 0.9, 0.9))
+    light = torchigd.PointLight((1.5, 2.0, 1.5), 8.0)
+    if motion == "translation":
+        d, step = torch.tensor([0.0, 0.0, 1.0], dtype=F64), 0.5 * _pixel(cam, 2.4)
+    else:
+        d, step = torch.tensor([0.0, 1.0, 0.0], dtype=F64), 0.5 * _pixel(cam, 2.4) / 0.3  # 0.3: radius of the ears
+    return Scene(f"bunny self-occlusion ({motion})", [unit_bunny()], cam, [light], motion, d, step)
+
+
+def camera_wall(size=64) -> Scene:
+    """The camera translating sideways in front of the bunny and a wall (parallax)."""
+    cam = _camera(size)
+    light = torchigd.PointLight((0.8, 1.2, 2.0), 6.0)
+    return Scene("camera translating in front of a wall (camera x)", [unit_bunny(), wall()], cam, [light],
+                 "camera_translation", torch.tensor([1.0, 0.0, 0.0], dtype=F64), 0.5 * _pixel(cam, 2.4))
+
+
+ACCEPTANCE = {
+    "bunny_wall": bunny_wall,
+    "sphere_floor": sphere_floor,
+    "overlapping": overlapping,
+    "bunny_self_translation": lambda size=64: bunny_self(size, "translation"),
+    "bunny_self_rotation": lambda size=64: bunny_self(size, "rotation"),
+    "camera_wall": camera_wall,
+}

@@ -1,0 +1,218 @@
+"""Boundary terms (METHOD.md section 4): occlusion silhouettes and shadow
+edges, judged against finite differences of independent renders on scenes
+where the interior term alone is wrong; plus the consistency of their
+reverse and forward modes, determinism and the automatic choice."""
+import os
+import sys
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+import torchigd
+from conftest import smooth_weight
+from torchigd.finite_differences import F64, agree, box3, image_fd, rel_l1, scalar_fd, scalar_grad
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "examples"))
+import scenes  # noqa: E402
+
+SIZE = 64
+
+
+@pytest.mark.parametrize("name", list(scenes.ACCEPTANCE))
+def test_scalar_loss_gradient_matches_finite_differences(name):
+    sc = scenes.ACCEPTANCE[name](SIZE)
+    w = smooth_weight(SIZE, SIZE, seed=3)
+    args = (sc.meshes, sc.cam, sc.lights, sc.key, sc.direction)
+    grads = scalar_grad(*args, w, spp=32, seeds=range(4))  # terms="auto"
+    interior = scalar_grad(*args, w, spp=32, seeds=range(4), terms="interior")
+    fds = scalar_fd(*args, sc.step, w, spp=128, seeds=range(100, 103))
+    ok, diff, se = agree(grads, fds)
+    ref = abs(fds.mean())
+    print(f"{sc.name}: auto {grads.mean():.3f} (error {diff / ref:.1%}), interior only {interior.mean():.3f} "
+          f"(error {abs(interior.mean() - fds.mean()) / ref:.1%}), FD {fds.mean():.3f}")
+    assert ok, (grads, fds, diff, se)
+
+
+@pytest.mark.parametrize("name", list(scenes.ACCEPTANCE))
+def test_gradient_image_matches_finite_differences(name):
+    size = 48
+    sc = scenes.ACCEPTANCE[name](size)
+    kw = dict(wrt=sc.key, direction=sc.direction, lights=sc.lights, spp=256)
+    g = torchigd.gradient_image(sc.meshes, sc.cam, sc.params(), edge_spp=64, **kw).numpy()
+    gi = torchigd.gradient_image(sc.meshes, sc.cam, sc.params(), terms="interior", **kw).numpy()
+    fd = image_fd(sc.meshes, sc.cam, sc.lights, sc.key, sc.direction, sc.step, spp=1024, seeds=range(2))
+    err, err_interior = rel_l1(box3(g), box3(fd)), rel_l1(box3(gi), box3(fd))
+    print(f"{sc.name}: gradient image relative L1 (3x3 smoothed) {err:.3f}, interior only {err_interior:.3f}")
+    assert err < 0.15
+
+
+def _all_params(n_meshes, n_lights=1):
+    return {"translation": torch.zeros(n_meshes, 3, dtype=F64), "rotation": torch.zeros(n_meshes, 3, dtype=F64),
+            "camera_translation": torch.zeros(3, dtype=F64), "camera_rotation": torch.zeros(3, dtype=F64),
+            "light_position": torch.tensor([[0.8, 1.2, 2.0]], dtype=F64)}
+
+
+def _boundary_part_reverse_and_forward(sc, g, tangents, terms):
+    p = {k: v.clone().requires_grad_(True) for k, v in _all_params(len(sc.meshes)).items()}
+    (torchigd.render(sc.meshes, sc.cam, p, lights=sc.lights, spp=4, terms=terms) * g).sum().backward()
+    reverse = sum(float((p[k].grad * tangents[k]).sum()) for k in p)
+    forward = sum(float((g * torchigd.gradient_image(sc.meshes, sc.cam, _all_params(len(sc.meshes)), wrt=k,
+                                                     direction=tangents[k], lights=sc.lights, spp=4,
+                                                     terms=terms)).sum()) for k in tangents)
+    return reverse, forward
+
+
+def test_reverse_and_forward_modes_are_adjoint():
+    """<g, J d> = <J^T g, d> for the boundary part alone: the backward and the
+    jvp of the edge terms are written separately, so this checks one against the other."""
+    sc = scenes.bunny_wall(32)
+    gen = torch.Generator().manual_seed(0)
+    g = torch.rand(32, 32, 3, generator=gen, dtype=F64)
+    tangents = {k: torch.randn(v.shape, generator=gen, dtype=F64) for k, v in _all_params(2).items()}
+    r_all, f_all = _boundary_part_reverse_and_forward(sc, g, tangents, "all")
+    r_int, f_int = _boundary_part_reverse_and_forward(sc, g, tangents, "interior")
+    boundary_r, boundary_f = r_all - r_int, f_all - f_int
+    assert abs(boundary_r) > 1e-3 * abs(r_int)  # the scene has boundary terms
+    assert boundary_r == pytest.approx(boundary_f, rel=1e-9)
+
+
+def test_light_position_gradient_includes_the_moving_shadow():
+    sc = scenes.sphere_floor(SIZE)
+    w = smooth_weight(SIZE, SIZE, seed=4)
+    base = {"light_position": torch.tensor([[0.4, 1.6, 0.6]], dtype=F64)}
+    d = torch.tensor([[1.0, 0.0, 0.0]], dtype=F64)
+    args = (sc.meshes, sc.cam, sc.lights, "light_position", d)
+    grads = scalar_grad(*args, w, spp=32, seeds=range(4), base=base)
+    interior = scalar_grad(*args, w, spp=32, seeds=range(4), base=base, terms="interior")
+    fds = scalar_fd(*args, 0.01, w, spp=128, seeds=range(100, 103), base=base)
+    ok, diff, se = agree(grads, fds)
+    print(f"light x: auto {grads.mean():.3f}, interior {interior.mean():.3f}, FD {fds.mean():.3f}")
+    assert ok, (grads, fds, diff, se)
+    assert not agree(interior, fds)[0]  # the shadow term is what makes the difference here
+
+
+def _gradients(sc, **kw):
+    p = {k: v.clone().requires_grad_(True) for k, v in _all_params(len(sc.meshes)).items()}
+    img = torchigd.render(sc.meshes, sc.cam, p, lights=sc.lights, spp=4, **kw)
+    (img * smooth_weight(*img.shape[:2])).sum().backward()
+    return {k: v.grad.clone() for k, v in p.items()}
+
+
+def test_boundary_gradients_are_deterministic_across_thread_counts():
+    sc = scenes.bunny_wall(32)
+    one, two, again = (_gradients(sc, terms="all", threads=t) for t in (1, 2, 2))
+    for k in one:
+        assert torch.equal(one[k], two[k]) and torch.equal(two[k], again[k]), k
+
+
+def test_edge_spp_zero_is_the_interior_term_and_more_edge_samples_change_only_noise():
+    sc = scenes.bunny_wall(32)
+    zero, interior = _gradients(sc, terms="all", edge_spp=0), _gradients(sc, terms="interior")
+    for k in zero:
+        assert torch.equal(zero[k], interior[k]), k
+    few, many = _gradients(sc, terms="all", edge_spp=2)["translation"], _gradients(sc, terms="all", edge_spp=64)["translation"]
+    assert not torch.equal(few, many)
+    assert float((few - many).abs().max()) < 0.2 * float(many.abs().max())
+
+
+def test_auto_uses_no_boundary_term_where_none_is_needed():
+    s = scenes.sphere(0.3)
+    cam = scenes._camera(32)
+    light = [torchigd.PointLight((1, 1, 2), 5.0)]
+    scene = SimpleNamespace(meshes=[s], cam=cam, lights=light)
+    auto, interior = _gradients(scene, terms="auto"), _gradients(scene, terms="interior")
+    for k in auto:
+        assert torch.equal(auto[k], interior[k]), k
+    e = torchigd.explain(s, cam, {"translation": torch.zeros(3)}, light)
+    assert e.terms == ["interior"]
+    assert any("only the constant background" in r for r in e.reasons)
+
+
+def test_explain_reports_the_terms_and_why():
+    sc = scenes.bunny_wall(32)
+    e = torchigd.explain(sc.meshes, sc.cam, {"translation": torch.zeros(2, 3)}, sc.lights)
+    assert e.terms == ["interior", "primary", "shadow"]
+    assert any("meshes 0 and 1 can overlap" in r for r in e.reasons)
+    assert any("mesh 0 is not convex" in r for r in e.reasons)
+    assert e.edges["primary_kept"] > 0 and e.edges["shadow_kept"] > 0
+    assert "primary:" in str(e) and "shadow:" in str(e)
+    cam_only = torchigd.explain(sc.meshes, sc.cam, {"camera_translation": torch.zeros(3)}, sc.lights)
+    assert cam_only.terms == ["interior", "primary"]
+    assert any("only the camera moves" in r for r in cam_only.reasons)
+    still = torchigd.explain(sc.meshes, sc.cam, {"albedo": torch.ones(2, 3)}, sc.lights)
+    assert still.terms == ["interior"]
+    assert torchigd.explain(sc.meshes, sc.cam, {}, sc.lights, terms="all").terms == ["interior", "primary", "shadow"]
+    assert torchigd.explain(sc.meshes, sc.cam, {"translation": torch.zeros(2, 3)}, sc.lights,
+                            terms="interior").terms == ["interior"]
+    grad = {"translation": torch.zeros(2, 3, requires_grad=True), "albedo": torch.ones(2, 3)}
+    assert torchigd.explain(sc.meshes, sc.cam, grad, sc.lights).differentiated == ["translation"]
+
+
+def test_auto_skips_shadows_of_meshes_that_cannot_reach_one_another():
+    a, b = scenes.sphere(0.2, centre=(-1.0, 0, 0)), scenes.sphere(0.2, centre=(1.0, 0, 0))
+    cam = scenes._camera(32, eye=(0, 0, 4))
+    e = torchigd.explain([a, b], cam, {"translation": torch.zeros(2, 3)}, [torchigd.PointLight((0, 0, 4), 5.0)])
+    assert e.terms == ["interior"]
+
+
+@pytest.mark.parametrize("terms, edge_spp, match", [
+    ("edges", 4, "terms"), (None, 4, "terms"), ("auto", -1, "edge_spp"), ("auto", "4", "edge_spp"),
+    ("auto", float("nan"), "edge_spp"), ("auto", 1e9, "edge_spp"),
+])
+def test_bad_term_arguments_are_named(terms, edge_spp, match):
+    sc = scenes.sphere_floor(16)
+    with pytest.raises((ValueError, TypeError), match=match):
+        torchigd.render(sc.meshes, sc.cam, sc.params(), lights=sc.lights, terms=terms, edge_spp=edge_spp)
+    with pytest.raises((ValueError, TypeError), match="wrt"):
+        torchigd.explain(sc.meshes, sc.cam, sc.params(), sc.lights, wrt="position")
+
+
+def test_mesh_topology_flags():
+    import trimesh
+
+    torus = trimesh.creation.torus(1.0, 0.3)
+    two = trimesh.util.concatenate([trimesh.creation.icosphere(2), trimesh.creation.icosphere(2).apply_translation([3, 0, 0])])
+    box = trimesh.creation.box()
+    assert scenes.sphere(1.0).bvh.is_convex and box.is_convex
+    assert torchigd.Mesh(box.vertices, box.faces).bvh.is_convex
+    assert not torchigd.Mesh(torus.vertices, torus.faces).bvh.is_convex
+    assert not torchigd.Mesh(two.vertices, two.faces).bvh.is_convex  # convex parts, but they can hide each other
+    assert not scenes.unit_bunny().bvh.is_convex
+    q = scenes.quad((0, 0, 0), (1, 0, 0), (0, 1, 0))
+    assert q.bvh.is_planar and not q.bvh.is_convex and q.bvh.num_edges == 5
+    half = trimesh.creation.icosphere(2)
+    half = half.submesh([np.where(half.triangles_center[:, 2] > 0)[0]], append=True)
+    assert not torchigd.Mesh(half.vertices, half.faces).bvh.is_convex  # open: can be seen from inside
+
+
+@pytest.mark.parametrize("case", ["camera_near_wall", "wall_edge_behind_camera", "leaving_frame", "grazing_wall",
+                                  "light_on_wall", "tiny_scene", "huge_scene"])
+def test_boundary_terms_stay_finite_at_the_extremes(case):
+    bunny, w = scenes.unit_bunny(), scenes.wall()
+    cam, light, scale = scenes._camera(32), torchigd.PointLight((0.8, 1.2, 2.0), 6.0), 1.0
+    meshes = [bunny, w]
+    if case == "camera_near_wall":
+        cam = scenes._camera(32, eye=(0.0, 0.0, -0.44), target=(0.0, 0.0, 1.0))
+    elif case == "wall_edge_behind_camera":
+        meshes = [bunny, scenes.quad((0, 0, 0.5), (3, 0, 0), (0, 0, 3))]  # a floor through the camera's plane
+        cam = scenes._camera(32, eye=(0.0, 0.3, 1.0))
+    elif case == "leaving_frame":
+        cam = scenes._camera(32, eye=(1.05, 0.1, 2.4), target=(1.05, 0.1, 0.0))
+    elif case == "grazing_wall":
+        cam = scenes._camera(32, eye=(0.0, 0.0, -0.4499), target=(0.0, 1.0, -0.45))
+    elif case == "light_on_wall":
+        light = torchigd.PointLight((0.3, 0.3, -0.45), 1.0)
+    else:
+        scale = 1e-3 if case == "tiny_scene" else 1e3
+        meshes = [torchigd.Mesh(m.vertices * scale, m.faces) for m in meshes]
+        cam = scenes._camera(32, eye=(0.0, 0.1 * scale, 2.4 * scale))
+        light = torchigd.PointLight((0.8 * scale, 1.2 * scale, 2.0 * scale), 6.0 * scale**2)
+    p = {"translation": torch.zeros(2, 3, dtype=F64, requires_grad=True),
+         "rotation": torch.zeros(2, 3, dtype=F64, requires_grad=True),
+         "camera_translation": torch.zeros(3, dtype=F64, requires_grad=True)}
+    img = torchigd.render(meshes, cam, p, lights=[light], spp=4, terms="all")
+    (img * smooth_weight(32, 32)).sum().backward()
+    for k, v in p.items():
+        assert torch.isfinite(v.grad).all(), (case, k, v.grad)
