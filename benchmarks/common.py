@@ -46,6 +46,31 @@ def bare_embree(mesh, cam, lights, spp):
     return lambda: _tracer.trace_rays_only([mesh.bvh], settings, p)
 
 
+def fd_steps(cam, distance):
+    """Per-axis finite-difference steps of a translation: about half a pixel of image motion."""
+    h = 0.5 * distance / cam.fx
+    return [h, h, h * distance / 1.0]  # toward the camera: the silhouette moves by about size/2 * h / z
+
+
+def fd_translation_gradient(meshes, cam, lights, moving, steps, spp, seeds, n_meshes=1):
+    """Central differences of mean(img^2) along each axis of mesh `moving`'s translation
+    (torchigd renders, common random numbers): mean over seeds and its standard error."""
+    import torch
+
+    import torchigd
+
+    g = np.zeros((len(seeds), 3))
+    for i, s in enumerate(seeds):
+        for a in range(3):
+            d = torch.zeros(n_meshes, 3, dtype=torch.float64)
+            d[moving, a] = steps[a]
+            p = [{"translation": sgn * (d if n_meshes > 1 else d[0])} for sgn in (1, -1)]
+            vals = [float(torchigd.render(meshes, cam, q, lights=lights, spp=spp, seed=s).double().square().mean())
+                    for q in p]
+            g[i, a] = (vals[0] - vals[1]) / (2 * steps[a])
+    return g.mean(0), g.std(0, ddof=1) / np.sqrt(len(seeds)) if len(seeds) > 1 else np.zeros(3)
+
+
 def best_time(fn, repeat=5, warmup=1):
     """Minimum wall time of fn() over `repeat` runs after `warmup` runs (seconds)."""
     return interleaved_times({"f": fn}, repeat, warmup)["f"]
@@ -80,4 +105,4 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-__all__ = ["bare_embree", "scaled_bunny_scene", "bunny_scene", "best_time", "interleaved_times", "markdown_table", "peak_rss_mb", "np"]
+__all__ = ["fd_steps", "fd_translation_gradient", "bare_embree", "scaled_bunny_scene", "bunny_scene", "best_time", "interleaved_times", "markdown_table", "peak_rss_mb", "np"]

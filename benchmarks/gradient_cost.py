@@ -1,4 +1,5 @@
-"""Cost and accuracy of the interior gradients on the bunny.
+"""Cost and accuracy of the gradients on the bunny, interior term alone and
+with the boundary terms that terms="auto" adds.
 
 1. forward+backward time as a ratio to the forward alone (goal <= 2x);
 2. the speed-accuracy trade: for spp 1, 4, 16, 64, 256, the forward+backward
@@ -6,9 +7,10 @@
    the scalar loss gradient d(sum w*I)/dt (RMS relative error over seeds) and
    the gradient image dI/dt_y (relative L1, raw and 3x3-smoothed).
 
-On the bunny (self-occlusion and self-shadowing: the interior term is biased
-there) and on a convex ellipsoid lit from the camera (the interior term is the
-whole derivative). Prints the tables, writes benchmarks/results_gradients.md
+On the bunny (self-occlusion and self-shadowing: the interior term alone is
+biased there, auto adds the occlusion and shadow terms) and on a convex
+ellipsoid lit from the camera (the interior term is the whole derivative and
+auto adds nothing). Prints the tables, writes benchmarks/results_gradients.md
 and benchmarks/spp_tradeoff_{bunny,ellipsoid}.png.
 """
 import argparse
@@ -72,47 +74,54 @@ def run_scene(name, args):
     def fwd(spp):
         return lambda: torchigd.render(mesh, cam, {"translation": torch.zeros(3, dtype=F64)}, lights=lights, spp=spp)
 
-    def fwd_bwd(spp, seed=0):
+    def fwd_bwd(spp, seed=0, terms="interior"):
         def run():
             t = torch.zeros(3, dtype=F64, requires_grad=True)
-            (torchigd.render(mesh, cam, {"translation": t}, lights=lights, spp=spp, seed=seed) * w).sum().backward()
+            (torchigd.render(mesh, cam, {"translation": t}, lights=lights, spp=spp, seed=seed, terms=terms)
+             * w).sum().backward()
             return float(t.grad[1])
         return run
 
-    t16 = interleaved_times({"fwd": fwd(16), "fwd+bwd": fwd_bwd(16)}, repeat=10)
-    ratio = t16["fwd+bwd"] / t16["fwd"]
+    t16 = interleaved_times({"fwd": fwd(16), "fwd+bwd": fwd_bwd(16), "auto": fwd_bwd(16, terms="auto")}, repeat=10)
+    ratio, ratio_auto = t16["fwd+bwd"] / t16["fwd"], t16["auto"] / t16["fwd"]
     print(f"{name} {args.size}x{args.size}, 16 spp: forward {t16['fwd'] * 1e3:.1f} ms, forward+backward "
-          f"{t16['fwd+bwd'] * 1e3:.1f} ms, ratio {ratio:.2f}x (goal <= 2x)")
+          f"{t16['fwd+bwd'] * 1e3:.1f} ms, ratio {ratio:.2f}x (goal <= 2x); with terms='auto' {ratio_auto:.2f}x")
 
     print(f"finite-difference reference: {args.ref_spp} spp, {args.seeds} seeds, step {h:.3g} (half a pixel)")
     ref_scalar = scalar_fd(mesh, cam, lights, "translation", up, h, w, spp=args.ref_spp, seeds=range(100, 100 + args.seeds))
     ref_value = ref_scalar.mean()
     ref_image = image_fd(mesh, cam, lights, "translation", up, h, spp=args.ref_spp, seeds=range(2))
 
-    rows, curve = [], []
+    rows, curve = [], {"interior": [], "auto": []}
     for spp in (1, 4, 16, 64, 256):
-        t = interleaved_times({"fb": fwd_bwd(spp)}, repeat=3 if spp >= 64 else 5)["fb"]
-        grads = np.array([fwd_bwd(spp, seed)() for seed in range(args.seeds)])
-        scalar_err = float(np.sqrt(np.mean((grads - ref_value) ** 2)) / abs(ref_value))
-        gi = torchigd.gradient_image(mesh, cam, {"translation": torch.zeros(3, dtype=F64)}, direction=up,
-                                     lights=lights, spp=spp).numpy()
-        img_err, img_err_s = rel_l1(gi, ref_image), rel_l1(box3(gi), box3(ref_image))
-        rows.append([spp, f"{t * 1e3:.1f}", f"{scalar_err:.4f}", f"{img_err:.3f}", f"{img_err_s:.3f}"])
-        curve.append((spp, t, scalar_err, img_err_s))
-        print(f"  spp {spp:4d}: {t * 1e3:8.1f} ms  loss-gradient error {scalar_err:.4f}  "
-              f"image error {img_err:.3f} (smoothed {img_err_s:.3f})")
+        row = [spp]
+        for terms in ("interior", "auto"):
+            t = interleaved_times({"fb": fwd_bwd(spp, terms=terms)}, repeat=3 if spp >= 64 else 5)["fb"]
+            grads = np.array([fwd_bwd(spp, seed, terms)() for seed in range(args.seeds)])
+            scalar_err = float(np.sqrt(np.mean((grads - ref_value) ** 2)) / abs(ref_value))
+            gi = torchigd.gradient_image(mesh, cam, {"translation": torch.zeros(3, dtype=F64)}, direction=up,
+                                         lights=lights, spp=spp, terms=terms).numpy()
+            img_err, img_err_s = rel_l1(gi, ref_image), rel_l1(box3(gi), box3(ref_image))
+            row += [f"{t * 1e3:.1f}", f"{scalar_err:.4f}", f"{img_err:.3f}", f"{img_err_s:.3f}"]
+            curve[terms].append((spp, t, scalar_err, img_err_s))
+            print(f"  spp {spp:4d} {terms:8s}: {t * 1e3:8.1f} ms  loss-gradient error {scalar_err:.4f}  "
+                  f"image error {img_err:.3f} (smoothed {img_err_s:.3f})")
+        rows.append(row)
     ref_noise = float(ref_scalar.std(ddof=1) / np.sqrt(len(ref_scalar)) / abs(ref_value))
-    header = ["spp", "fwd+bwd ms", "loss-gradient rel. error (RMS)", "gradient image rel. L1", "3x3-smoothed"]
-    note = ("The bunny's ears and body occlude each other and shadow each other: those boundaries are not "
-            "interior, so the loss-gradient error levels off at high spp (the bias of the missing boundary "
-            "terms), while the noise part keeps falling." if name == "bunny" else
+    header = ["spp"] + [f"{c} ({terms})" for terms in ("interior", "auto") for c in
+                        ("fwd+bwd ms", "loss-gradient rel. error (RMS)", "gradient image rel. L1", "3x3-smoothed")]
+    note = ("The bunny's ears and body occlude each other and shadow each other: with the interior term alone the "
+            "loss-gradient error levels off at high spp (the bias of the missing boundary terms); terms='auto' "
+            "adds them (edge_spp=4) and the error keeps falling." if name == "bunny" else
             "Convex and lit from the camera: no occlusion or shadow boundary is visible, the interior term is "
-            "the whole derivative and the error falls with spp down to the reference's own noise.")
+            "the whole derivative (auto adds nothing) and the error falls with spp down to the reference's own "
+            "noise.")
     md = "\n".join([
         f"## {name} {args.size}x{args.size}, 1 light, Gaussian filter",
         "",
         f"Forward {t16['fwd'] * 1e3:.1f} ms, forward+backward {t16['fwd+bwd'] * 1e3:.1f} ms at 16 spp: "
-        f"**{ratio:.2f}x** the forward (goal <= 2x).",
+        f"**{ratio:.2f}x** the forward (goal <= 2x); with terms='auto' {t16['auto'] * 1e3:.1f} ms, "
+        f"{ratio_auto:.2f}x.",
         "",
         f"Reference: central finite differences, {args.ref_spp} spp, step half a pixel; its own relative "
         f"standard error {ref_noise:.4f}. The loss is sum(w * I) with a smooth weight image w; motion: +y.",
@@ -127,16 +136,17 @@ def run_scene(name, args):
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        c = np.array(curve)
         fig, ax = plt.subplots(1, 2, figsize=(9, 3.6))
-        ax[0].loglog(c[:, 0], c[:, 1] * 1e3, "o-")
-        ax[0].set(xlabel="samples per pixel", ylabel="forward+backward (ms)", title="cost")
-        ax[1].loglog(c[:, 1] * 1e3, c[:, 2], "o-", label="loss gradient (RMS rel.)")
-        ax[1].loglog(c[:, 1] * 1e3, c[:, 3], "s-", label="gradient image (rel. L1, 3x3)")
-        for spp, t, e, _ in curve:
-            ax[1].annotate(str(int(spp)), (t * 1e3, e), textcoords="offset points", xytext=(4, 4), fontsize=8)
+        for terms, style in (("interior", "--"), ("auto", "-")):
+            c = np.array(curve[terms])
+            ax[0].loglog(c[:, 0], c[:, 1] * 1e3, "o" + style, label=f"terms={terms}")
+            ax[1].loglog(c[:, 1] * 1e3, c[:, 2], "o" + style, label=f"loss gradient (RMS rel.), {terms}")
+            ax[1].loglog(c[:, 1] * 1e3, c[:, 3], "s" + style, label=f"gradient image (rel. L1, 3x3), {terms}")
+            for spp, t, e, _ in curve[terms]:
+                ax[1].annotate(str(int(spp)), (t * 1e3, e), textcoords="offset points", xytext=(4, 4), fontsize=8)
+        ax[0].legend(fontsize=8)
         ax[1].set(xlabel="forward+backward (ms)", ylabel="error vs finite differences", title="speed vs accuracy")
-        ax[1].legend(fontsize=8)
+        ax[1].legend(fontsize=6)
         fig.suptitle(name)
         fig.tight_layout()
         fig.savefig(os.path.join(HERE, f"spp_tradeoff_{name}.png"), dpi=110)

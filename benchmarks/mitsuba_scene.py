@@ -17,39 +17,45 @@ def available():
     return None
 
 
-class MitsubaBunny:
-    """mean(img^2) and its gradient with respect to a translation of the mesh."""
+class MitsubaScene:
+    """mean(img^2) and its gradient with respect to a translation of one mesh,
+    in Mitsuba 3 (direct_projective: sppc = spp, with sppp / sppi samples for
+    its primary and indirect (shadow) visibility terms)."""
 
-    def __init__(self, desc, spp, sppp):
+    def __init__(self, meshes, eye, target, fov, size, lights, moving, spp, sppp, sppi=0):
+        """meshes: list of dicts (vertices, faces, albedo); lights: list of (position, scalar intensity)."""
         import drjit as dr
         import mitsuba as mi
         import trimesh
 
         mi.set_variant("llvm_ad_rgb")
+        mi.set_log_level(mi.LogLevel.Error)  # sppi warns when a scene has no indirect silhouettes (point lights)
         self.dr, self.mi = dr, mi
         self.tmp = tempfile.mkdtemp(prefix="tigd_mi_")
-        path = os.path.join(self.tmp, "bunny.ply")
-        trimesh.Trimesh(desc["vertices"], desc["faces"], process=False).export(path)
-        n = desc["size"]
         scene = {
             "type": "scene",
-            "integrator": {"type": "direct_projective", "sppc": spp, "sppp": sppp, "sppi": 0},
+            "integrator": {"type": "direct_projective", "sppc": spp, "sppp": sppp, "sppi": sppi},
             "sensor": {
-                "type": "perspective", "fov": desc["fov"], "fov_axis": "x",
-                "to_world": mi.ScalarTransform4f().look_at(origin=desc["eye"].tolist(), target=[0, 0, 0],
-                                                           up=[0, 1, 0]),
-                "film": {"type": "hdrfilm", "width": n, "height": n, "rfilter": {"type": "gaussian"},
+                "type": "perspective", "fov": fov, "fov_axis": "x",
+                "to_world": mi.ScalarTransform4f().look_at(origin=list(map(float, eye)),
+                                                           target=list(map(float, target)), up=[0, 1, 0]),
+                "film": {"type": "hdrfilm", "width": size, "height": size, "rfilter": {"type": "gaussian"},
                          "pixel_format": "rgb", "sample_border": True},
                 "sampler": {"type": "independent", "sample_count": spp},
             },
-            "bunny": {"type": "ply", "filename": path, "face_normals": True,
-                      "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": list(desc["albedo"])}}},
-            "light": {"type": "point", "position": desc["light_pos"].tolist(),
-                      "intensity": {"type": "rgb", "value": [desc["light_intensity"]] * 3}},
         }
+        for i, m in enumerate(meshes):
+            path = os.path.join(self.tmp, f"mesh{i}.ply")
+            trimesh.Trimesh(m["vertices"], m["faces"], process=False).export(path)
+            scene[f"mesh{i}"] = {"type": "ply", "filename": path, "face_normals": True,
+                                 "bsdf": {"type": "diffuse",
+                                          "reflectance": {"type": "rgb", "value": list(map(float, m["albedo"]))}}}
+        for i, (pos, intensity) in enumerate(lights):
+            scene[f"light{i}"] = {"type": "point", "position": list(map(float, pos)),
+                                  "intensity": {"type": "rgb", "value": [float(intensity)] * 3}}
         self.scene = mi.load_dict(scene)
         self.params = mi.traverse(self.scene)
-        self.key = "bunny.vertex_positions"
+        self.key = f"mesh{moving}.vertex_positions"
         self.v0 = dr.unravel(mi.Point3f, self.params[self.key])
         self.spp = spp
 
@@ -89,3 +95,11 @@ class MitsubaBunny:
         g = dr.grad(t)
         dr.sync_thread()
         return float(loss.array[0]) if hasattr(loss, "array") else float(loss[0]), np.array([g.x[0], g.y[0], g.z[0]])
+
+
+class MitsubaBunny(MitsubaScene):
+    """The benchmark bunny scene (common.scaled_bunny_scene's description)."""
+
+    def __init__(self, desc, spp, sppp):
+        super().__init__([desc], desc["eye"], [0, 0, 0], desc["fov"], desc["size"],
+                         [(desc["light_pos"], desc["light_intensity"])], 0, spp, sppp)

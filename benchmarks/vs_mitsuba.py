@@ -8,6 +8,9 @@ interior only (sppc=spp, sppp=0, sppi=0) and with its primary-silhouette term
 after a warm-up (Mitsuba compiles on its first call; dr.sync_thread() is
 called before reading the clock).
 
+torchigd runs with its default terms="auto": on the bunny that is the interior
+term plus the occlusion and shadow boundary terms (edge_spp=4).
+
 Accuracy: the relative error |g - g_ref| / |g_ref| of the 3-vector gradient
 (RMS over seeds), g_ref by central finite differences of torchigd renders at
 high spp with common random numbers (Mitsuba's images match ours to the noise;
@@ -25,7 +28,8 @@ import numpy as np
 import torch
 
 import torchigd
-from common import HERE, bare_embree, interleaved_times, markdown_table, scaled_bunny_scene
+from common import (HERE, bare_embree, fd_steps, fd_translation_gradient, interleaved_times, markdown_table,
+                    scaled_bunny_scene)
 from mitsuba_scene import MitsubaBunny, available
 
 F64 = torch.float64
@@ -62,22 +66,8 @@ class Mitsuba:
         return self.m.loss_and_grad(seed)
 
 
-def fd_steps(cam, distance):
-    h = 0.5 * distance / cam.fx  # half a pixel of image motion across the view
-    return [h, h, h * distance / 1.0]  # toward the camera: the silhouette moves by about size/2 * h / z
-
-
 def fd_reference(mesh, cam, lights, distance, spp, seeds):
-    steps = fd_steps(cam, distance)
-    g = np.zeros((len(seeds), 3))
-    for i, s in enumerate(seeds):
-        for a in range(3):
-            d = torch.zeros(3, dtype=F64)
-            d[a] = steps[a]
-            vals = [float(torchigd.render(mesh, cam, {"translation": sgn * d}, lights=lights, spp=spp, seed=s)
-                          .double().square().mean()) for sgn in (1, -1)]
-            g[i, a] = (vals[0] - vals[1]) / (2 * steps[a])
-    return g.mean(0), g.std(0, ddof=1) / np.sqrt(len(seeds)) if len(seeds) > 1 else np.zeros(3)
+    return fd_translation_gradient(mesh, cam, lights, 0, fd_steps(cam, distance), spp, seeds)
 
 
 def grad_error(system, ref, seeds):

@@ -5,7 +5,10 @@ pose (translation off by 20% of the bunny's size, rotation off by 20 degrees)
 and recovers it with torch.optim.Adam through torchigd.render.
 ``--camera`` perturbs and recovers the camera's pose instead (10% of the
 bunny's size and 3 degrees about the camera's centre, so that the bunny stays
-in view).
+in view). ``--wall`` puts a lit wall behind the bunny, which receives its
+shadow: the interior term alone is then biased, and the default
+``terms="auto"`` adds the occlusion and shadow boundary terms
+(``--terms interior`` shows the difference).
 
 Writes out/pose_fit.png (target | start | current | final, and |final - target|)
 and out/pose_fit_curves.png (loss and pose errors per iteration), and prints
@@ -42,19 +45,35 @@ def perturbation(size, rng, translation_frac, rotation_deg):
             torch.tensor(math.radians(rotation_deg) * axis / np.linalg.norm(axis), dtype=F64))
 
 
+def wall_behind(mesh):
+    """A wall facing the camera of bunny_scene, 0.6 sizes behind the bunny's centre."""
+    lo, hi = mesh.bounds()
+    c, d = (lo + hi) / 2, float(np.linalg.norm(hi - lo))
+    z = c[2] - 0.6 * d
+    v = np.array([[c[0] - 2 * d, c[1] - 2 * d, z], [c[0] + 2 * d, c[1] - 2 * d, z],
+                  [c[0] + 2 * d, c[1] + 2 * d, z], [c[0] - 2 * d, c[1] + 2 * d, z]])
+    return torchigd.Mesh(v, np.array([[0, 1, 2], [0, 2, 3]]), albedo=(0.55, 0.6, 0.65))
+
+
 def fit(args):
     mesh, cam, lights = bunny_scene(args.size)
     lo, hi = mesh.bounds()
     size = float(np.linalg.norm(hi - lo))
+    meshes = [mesh, wall_behind(mesh)] if args.wall else [mesh]
     rng = np.random.default_rng(args.seed)
     t_key, r_key = ("camera_translation", "camera_rotation") if args.camera else ("translation", "rotation")
     true_t = torch.zeros(3, dtype=F64)
     true_r = torch.tensor([0.0, 0.3, 0.0], dtype=F64) if not args.camera else torch.zeros(3, dtype=F64)
     # the camera turns about its own centre: 20 degrees would leave the bunny out of view
     dt, dr = perturbation(size, rng, 0.2, 20.0) if not args.camera else perturbation(size, rng, 0.1, 3.0)
+    def pose(t, r):
+        """params for the bunny's (or the camera's) pose; the wall stays put."""
+        if args.camera or not args.wall:
+            return {t_key: t, r_key: r}
+        return {t_key: torch.stack([t, torch.zeros_like(t)]), r_key: torch.stack([r, torch.zeros_like(r)])}
+
     with torch.no_grad():
-        target = torchigd.render(mesh, cam, {t_key: true_t, r_key: true_r}, lights=lights, spp=args.target_spp,
-                                 seed=12345)
+        target = torchigd.render(meshes, cam, pose(true_t, true_r), lights=lights, spp=args.target_spp, seed=12345)
     # optimise in units of the bunny's size (translation) and radians (rotation)
     t_hat = ((true_t + dt) / size).clone().requires_grad_(True)
     r_hat = torchigd.axis_angle_to_matrix(dr) @ torchigd.axis_angle_to_matrix(true_r)
@@ -63,7 +82,7 @@ def fit(args):
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=args.iters, eta_min=args.lr * 0.05)
 
     def render_at(t, r, spp, seed):
-        return torchigd.render(mesh, cam, {t_key: t * size, r_key: r}, lights=lights, spp=spp, seed=seed)
+        return torchigd.render(meshes, cam, pose(t * size, r), lights=lights, spp=spp, seed=seed, terms=args.terms)
 
     with torch.no_grad():
         start = render_at(t_hat, r_var, args.target_spp, 1)
@@ -90,7 +109,8 @@ def fit(args):
         final = render_at(t_hat, r_var, args.target_spp, 2)
     return dict(target=target, start=start, current=snapshots.get("current", final), final=final,
                 snapshot_iter=args.iters // 4,
-                history=np.array(history), elapsed=elapsed, mode=("camera" if args.camera else "object"))
+                history=np.array(history), elapsed=elapsed,
+                mode=("camera" if args.camera else "object") + (" (wall)" if args.wall else ""))
 
 
 def _matrix_to_axis_angle(R):
@@ -145,6 +165,8 @@ def save_figures(res, out):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--camera", action="store_true", help="recover a perturbed camera pose instead of the object's")
+    ap.add_argument("--wall", action="store_true", help="a lit wall behind the bunny (boundary terms needed)")
+    ap.add_argument("--terms", default="auto", choices=["auto", "interior", "all"], help="gradient terms (render's terms)")
     ap.add_argument("--size", type=int, default=128, help="image width and height")
     ap.add_argument("--spp", type=int, default=16, help="samples per pixel per iteration")
     ap.add_argument("--target-spp", type=int, default=128)

@@ -19,6 +19,16 @@ def test_pose_fit_short_run_converges(tmp_path):
     assert (tmp_path / "pose_fit_curves.png").stat().st_size > 1000
 
 
+def test_pose_fit_in_front_of_a_wall_converges_with_auto_terms(tmp_path):
+    import pose_fit
+
+    res = pose_fit.main(["--wall", "--iters", "60", "--size", "64", "--spp", "8", "--quiet", "--out", str(tmp_path)])
+    h = res["history"]
+    assert res["mode"] == "object (wall)"
+    assert h[0, 1] > 0.1 and h[0, 2] > 10
+    assert h[-1, 1] < 0.02 and h[-1, 2] < 2.0
+
+
 def test_pose_fit_prints_final_line(tmp_path):
     out = subprocess.run([sys.executable, os.path.join(EXAMPLES, "pose_fit.py"), "--iters", "5", "--size", "32",
                           "--spp", "2", "--target-spp", "4", "--quiet", "--out", str(tmp_path)],

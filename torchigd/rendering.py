@@ -202,7 +202,8 @@ def render(meshes, cam, params=None, *, lights=(), spp=16, seed=0, filter="gauss
         background: radiance of rays that hit nothing, scalar or RGB.
         threads: worker threads (default: all cores).
         terms: gradient terms: "auto" (default: the boundary terms a scene needs, see
-            ``torchigd.explain``), "interior" (interior term only) or "all".
+            ``torchigd.explain``), "interior" (interior term only), "primary" or "shadow"
+            (interior plus occlusion or shadow boundaries), or "all".
         edge_spp: boundary-term samples per pixel of edge length (cost of the backward only;
             the image does not depend on it).
 

@@ -9,8 +9,9 @@ surface. Two boundary terms cover the rest:
 - ``shadow``: shadow edges of point lights on visible receivers.
 
 ``terms="auto"`` turns each on only when the scene can have it, judged
-conservatively from bounding spheres and mesh convexity; ``"interior"`` and
-``"all"`` override the choice. ``explain`` reports the decision.
+conservatively from bounding spheres and mesh convexity; ``"interior"``,
+``"primary"``, ``"shadow"`` (the interior plus that one term) and ``"all"``
+override the choice. ``explain`` reports the decision.
 """
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-TERMS = ("auto", "interior", "all")
+TERMS = ("auto", "interior", "primary", "shadow", "all")
 _MESH_POSE = ("R", "t")
 _CAMERA_POSE = ("cam_R", "cam_t")
 
@@ -80,9 +81,10 @@ def choose(terms, meshes, lights, cam_centre, tensors, moving) -> TermChoice:
     ``moving``: the set of resolved keys that are differentiated."""
     if terms == "interior":
         return TermChoice(False, False, ["terms='interior': boundary terms switched off"])
-    if terms == "all":
-        return TermChoice(True, bool(lights), ["terms='all': every boundary term computed"]
-                          + ([] if lights else ["no lights: no shadow edges"]))
+    if terms in ("all", "primary", "shadow"):
+        shadow = terms != "primary" and bool(lights)
+        return TermChoice(terms != "shadow", shadow, [f"terms={terms!r}: chosen by the caller"]
+                          + ([] if lights or terms == "primary" else ["no lights: no shadow edges"]))
     R, t, light_pos = tensors
     mesh_moves = any(k in moving for k in _MESH_POSE)
     geometry_moves = mesh_moves or any(k in moving for k in _CAMERA_POSE)
