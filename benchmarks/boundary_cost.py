@@ -7,8 +7,11 @@ terms="auto" must cost nothing extra, and the bunny alone, which occludes
 and shadows itself). Loss mean(img^2), gradient with respect to the moving
 mesh's translation.
 
-- Cost: forward+backward time of each term choice, as ratios to the
-  interior-only backward in the same process (interleaved runs, minimum).
+- Cost: the backward alone of each term choice (the boundary terms live
+  there; the forward is the same for all), as ratios to the interior-only
+  backward, and the forward+backward ratio of terms="auto" (interleaved
+  runs in one process, minimum of 20: this machine's timings spread by
+  +-30%).
 - Speed against accuracy: the relative error of the 3-vector gradient (RMS
   over seeds) against central finite differences of torchigd renders at
   1024 spp, for edge_spp 1..64, and for Mitsuba 3.9.1 direct_projective with
@@ -60,6 +63,13 @@ class Ours:
         torchigd.render(self.sc.meshes, self.sc.cam, {"translation": torch.zeros(self.n, 3, dtype=F64)},
                         lights=self.sc.lights, spp=self.spp, seed=seed)
 
+    def backward_only(self):
+        """A callable that runs the backward of one render again (the graph is kept between calls)."""
+        t = torch.zeros(self.n, 3, dtype=F64, requires_grad=True)
+        loss = torchigd.render(self.sc.meshes, self.sc.cam, {"translation": t}, lights=self.sc.lights, spp=self.spp,
+                               terms=self.terms, edge_spp=self.edge_spp).square().mean()
+        return lambda: loss.backward(retain_graph=True)
+
     def loss_and_grad(self, seed=0):
         t = torch.zeros(self.n, 3, dtype=F64, requires_grad=True)
         img = torchigd.render(self.sc.meshes, self.sc.cam, {"translation": t}, lights=self.sc.lights, spp=self.spp,
@@ -103,22 +113,25 @@ def main():
         print(s, flush=True)
         lines.append(s)
 
-    say(f"## Cost of each term: forward+backward time, {size}x{size}, {SPP} spp, edge_spp=4")
+    say(f"## Cost of each term: backward time, {size}x{size}, {SPP} spp, edge_spp=4")
     say()
     cost_rows = []
     for name, sc in scene_list(size):
         systems = {c: Ours(sc, SPP, c) for c in CONFIGS}
-        fns = {"forward": systems["interior"].forward, **{c: s.loss_and_grad for c, s in systems.items()}}
-        t = interleaved_times(fns, repeat=3 if args.quick else 8)
+        fns = {"forward": systems["interior"].forward, **{c: s.backward_only() for c, s in systems.items()}}
+        t = interleaved_times(fns, repeat=5 if args.quick else 20)
         chosen = torchigd.explain(sc.meshes, sc.cam, {"translation": torch.zeros(len(sc.meshes), 3)}, sc.lights)
+        auto_total = (t["forward"] + t["auto"]) / (t["forward"] + t["interior"])
         cost_rows.append([name, f"{t['forward'] * 1e3:.1f}", f"{t['interior'] * 1e3:.1f}"]
-                         + [f"{t[c] / t['interior']:.3f}" for c in CONFIGS[1:]] + [", ".join(chosen.terms[1:]) or "-"])
+                         + [f"{t[c] / t['interior']:.2f}" for c in CONFIGS[1:]]
+                         + [f"{auto_total:.3f}", ", ".join(chosen.terms[1:]) or "-"])
         print(cost_rows[-1], flush=True)
-    say(markdown_table(["scene", "forward ms", "fwd+bwd interior ms", "primary / interior", "shadow / interior",
-                        "all / interior", "auto / interior", "auto chose"], cost_rows))
+    say(markdown_table(["scene", "forward ms", "backward ms, interior", "backward: primary / interior",
+                        "shadow / interior", "all / interior", "auto / interior", "fwd+bwd: auto / interior",
+                        "auto chose"], cost_rows))
     say()
     say("The image is the same for every choice (the boundary terms live in the backward only). "
-        "Goal: auto within 5% of interior on black-background scenes that need no term.")
+        "Goal: auto within 5% of interior (fwd+bwd) on black-background scenes that need no term.")
 
     for name, sc in scene_list(size)[:2] + scene_list(size)[3:]:
         distance = 2.4

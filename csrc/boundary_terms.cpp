@@ -15,6 +15,7 @@ constexpr double kOutsidePx = 1e-3;     // image offset of the ray that finds B 
 constexpr double kOutsideAngle = 1e-5;  // angular offset of the light ray that passes just outside an occluder
 constexpr double kDepthTol = 1e-3;      // relative gap within which a surface does not hide an edge point
 constexpr int64_t kMaxSamples = int64_t{1} << 24;
+constexpr int64_t kBatch = int64_t{1} << 16;  // samples traced, used and dropped at a time: memory stays bounded
 constexpr int kChunk = 256;
 constexpr uint64_t kPrimaryStream = 0x9C6E8F1D2A3B4C5Dull, kShadowStream = 0x1F2E3D4C5B6A7988ull;
 
@@ -54,9 +55,9 @@ void for_each_contour_edge(const MeshBVH& mesh, const Vec3& eye, F&& f) {
     const MeshEdges& E = mesh.edges();
     std::vector<unsigned char> facing(static_cast<size_t>(mesh.num_faces()));
     for (int64_t i = 0; i < mesh.num_faces(); ++i) {
-        const uint32_t* fv = mesh.face(static_cast<uint32_t>(i));
-        const Vec3 a = mesh.vertex(fv[0]);
-        facing[i] = dot(cross(mesh.vertex(fv[1]) - a, mesh.vertex(fv[2]) - a), eye - a) > 0;
+        const double* n = &E.face_normal[3 * i];
+        const Vec3 to_eye = eye - mesh.vertex(mesh.face(static_cast<uint32_t>(i))[0]);
+        facing[i] = n[0] * to_eye.x + n[1] * to_eye.y + n[2] * to_eye.z > 0;
     }
     for (int64_t e = 0; e < E.size(); ++e) {
         const int64_t f0 = E.face[2 * e], f1 = E.face[2 * e + 1];
@@ -92,6 +93,7 @@ struct Strata {
     double total = 0;
     int64_t count = 0;
 
+    Strata() = default;
     // `samples`: how many to draw (rounded up, at most kMaxSamples)
     Strata(const std::vector<Candidate>& c, double samples) {
         cum.reserve(c.size());
@@ -111,16 +113,27 @@ struct Strata {
     }
 };
 
-// Runs make(k, out) for samples [0, n) in parallel; the results come back in sample order.
+}  // namespace
+
+// The sampling plan of one term: its candidate edges and their strata.
+struct EdgePlan {
+    std::vector<Candidate> cands;
+    Strata strata;
+    double weight = 0;  // primary: image arc length per sample
+    uint64_t key = 0;
+};
+
+namespace {
+// Runs make(k, out) for samples [k0, k1) in parallel; the results come back in sample order.
 template <class T, class Make>
-std::vector<T> sample_in_parallel(int64_t n, int threads, const Poll& poll, Make&& make) {
-    const int chunks = static_cast<int>((n + kChunk - 1) / kChunk);
+std::vector<T> sample_in_parallel(int64_t k0, int64_t k1, int threads, const Poll& poll, Make&& make) {
+    const int chunks = static_cast<int>((k1 - k0 + kChunk - 1) / kChunk);
     std::vector<std::vector<T>> parts(chunks);
     parallel_for(
         chunks, threads,
         [&](int c) {
-            const int64_t k1 = std::min<int64_t>(n, static_cast<int64_t>(c + 1) * kChunk);
-            for (int64_t k = static_cast<int64_t>(c) * kChunk; k < k1; ++k) {
+            const int64_t end = std::min<int64_t>(k1, k0 + static_cast<int64_t>(c + 1) * kChunk);
+            for (int64_t k = k0 + static_cast<int64_t>(c) * kChunk; k < end; ++k) {
                 T out;
                 if (make(k, out)) parts[c].push_back(out);
             }
@@ -208,13 +221,16 @@ ShadowGeometry shadow_geometry(const ShadowEdgeSample& q, const Settings& s, con
 }  // namespace
 
 BoundaryTerms::BoundaryTerms(const TopLevel& top, const Settings& s, const ParamSet& p, const Poll& poll)
-    : s_(s), p_(p) {
+    : top_(top), s_(s), p_(p), poll_(poll), primary_(new EdgePlan), shadow_(new EdgePlan) {
     if (s.edge_spp <= 0) return;
-    if (s.primary_edges) sample_primary(top, poll);
-    if (s.shadow_edges && p.num_lights > 0) sample_shadows(top, poll);
+    if (s.primary_edges) plan_primary();
+    if (s.shadow_edges && p.num_lights > 0) plan_shadows();
 }
 
-void BoundaryTerms::sample_primary(const TopLevel& top, const Poll& poll) {
+BoundaryTerms::~BoundaryTerms() = default;
+
+void BoundaryTerms::plan_primary() {
+    const TopLevel& top = top_;
     const Mat3 Rc = p_.camera_R();
     const Vec3 tc = p_.camera_t();
     const double znear = s_.ray_eps;
@@ -249,58 +265,61 @@ void BoundaryTerms::sample_primary(const TopLevel& top, const Poll& poll) {
     }
     double length = 0;
     for (const Candidate& c : cands) length += c.weight;
-    const Strata strata(cands, s_.edge_spp * length);
-    counts_.primary_edges = static_cast<int64_t>(cands.size());
-    counts_.primary_samples = strata.count;
-    const int64_t n = strata.count;
-    const double weight = n > 0 ? strata.total / static_cast<double>(n) : 0.0;
-    const uint64_t key = mix64(s_.seed ^ kPrimaryStream);
-    primary_ = sample_in_parallel<PrimaryEdgeSample>(n, s_.threads, poll, [&](int64_t k, PrimaryEdgeSample& out) {
-        double local;
-        const Candidate& c = cands[strata.locate(k, key, local)];
-        const MeshBVH& mesh = top.mesh(c.mesh);
-        const MeshEdges& E = mesh.edges();
-        const double sp = c.s0 + local * (c.s1 - c.s0);
-        out.u = c.ua[0] + sp * (c.ub[0] - c.ua[0]);
-        out.v = c.ua[1] + sp * (c.ub[1] - c.ua[1]);
-        const double lam = (sp / c.zb) / ((1 - sp) / c.za + sp / c.zb);  // perspective-correct point on the edge
-        const Vec3 x = c.a + lam * (c.b - c.a);
-        const Vec3 xw = to_world(s_, p_, c.mesh, x), xc = mul_t(Rc, xw - tc);
-        const Projection pr = project(s_.intr, xc, Vec3{}, s_.grazing_cos);
-        if (!pr.valid) return false;
-        // outward normal: away from the image direction toward the inside face's third vertex
-        const Vec3 x3c = mul_t(Rc, to_world(s_, p_, c.mesh, third_vertex(mesh, c.inside_face, E.vertex[2 * c.edge],
-                                                                           E.vertex[2 * c.edge + 1])) - tc) - xc;
-        const double mi[2] = {pr.du[0] * x3c.x + pr.du[2] * x3c.z, pr.dv[1] * x3c.y + pr.dv[2] * x3c.z};
-        const double tx = c.ub[0] - c.ua[0], ty = c.ub[1] - c.ua[1], tl = std::hypot(tx, ty);
-        const double side = (ty * mi[0] - tx * mi[1]) / tl;
-        if (!(std::fabs(side) > 0)) return false;
-        const double sgn = side > 0 ? -1.0 : 1.0;
-        out.nu[0] = sgn * ty / tl;
-        out.nu[1] = -sgn * tx / tl;
-        if (occluded(top, tc, xw - tc, 1.0 - kDepthTol)) return false;  // the edge point is hidden
-        const Vec3 dir = mul(Rc, camera_ray_dir(s_.intr, out.u + kOutsidePx * out.nu[0], out.v + kOutsidePx * out.nu[1]));
-        const SingleHit h = hit_beyond_edge(top, tc, dir, xc.z * (1 + kDepthTol), c.mesh, E.face[2 * c.edge],
-                                            E.face[2 * c.edge + 1]);
-        if (!h.hit) return false;  // background behind: L_B - b = 0
-        Vec3 xwB, nwB;
-        if (!make_hit_record(top, s_, p_, h.mesh, h.face, h.b1, h.b2, dir, out.back, xwB, nwB)) return false;
-        out.back.visible = light_visibility(top, s_, p_, xwB, nwB);
-        const SampleEval eB = evaluate_sample(out.back, s_, p_, true);
-        if (!eB.valid) return false;
-        bool contributes = false;
-        for (int ch = 0; ch < 3; ++ch) contributes |= eB.L[ch] != s_.background[ch];
-        if (!contributes) return false;
-        out.front.x_rest = x;
-        out.front.n_rest = Vec3{};
-        out.front.mesh = c.mesh;
-        out.weight = weight;
-        return true;
-    });
-    counts_.primary_kept = static_cast<int64_t>(primary_.size());
+    primary_->strata = Strata(cands, s_.edge_spp * length);
+    primary_->cands = std::move(cands);
+    const int64_t n = primary_->strata.count;
+    primary_->weight = n > 0 ? primary_->strata.total / static_cast<double>(n) : 0.0;
+    primary_->key = mix64(s_.seed ^ kPrimaryStream);
 }
 
-void BoundaryTerms::sample_shadows(const TopLevel& top, const Poll& poll) {
+bool BoundaryTerms::make_primary(int64_t k, PrimaryEdgeSample& out) const {
+    const TopLevel& top = top_;
+    const Mat3 Rc = p_.camera_R();
+    const Vec3 tc = p_.camera_t();
+    double local;
+    const Candidate& c = primary_->cands[primary_->strata.locate(k, primary_->key, local)];
+    const MeshBVH& mesh = top.mesh(c.mesh);
+    const MeshEdges& E = mesh.edges();
+    const double sp = c.s0 + local * (c.s1 - c.s0);
+    out.u = c.ua[0] + sp * (c.ub[0] - c.ua[0]);
+    out.v = c.ua[1] + sp * (c.ub[1] - c.ua[1]);
+    const double lam = (sp / c.zb) / ((1 - sp) / c.za + sp / c.zb);  // perspective-correct point on the edge
+    const Vec3 x = c.a + lam * (c.b - c.a);
+    const Vec3 xw = to_world(s_, p_, c.mesh, x), xc = mul_t(Rc, xw - tc);
+    const Projection pr = project(s_.intr, xc, Vec3{}, s_.grazing_cos);
+    if (!pr.valid) return false;
+    // outward normal: away from the image direction toward the inside face's third vertex
+    const Vec3 x3c = mul_t(Rc, to_world(s_, p_, c.mesh, third_vertex(mesh, c.inside_face, E.vertex[2 * c.edge],
+                                                                       E.vertex[2 * c.edge + 1])) - tc) - xc;
+    const double mi[2] = {pr.du[0] * x3c.x + pr.du[2] * x3c.z, pr.dv[1] * x3c.y + pr.dv[2] * x3c.z};
+    const double tx = c.ub[0] - c.ua[0], ty = c.ub[1] - c.ua[1], tl = std::hypot(tx, ty);
+    const double side = (ty * mi[0] - tx * mi[1]) / tl;
+    if (!(std::fabs(side) > 0)) return false;
+    const double sgn = side > 0 ? -1.0 : 1.0;
+    out.nu[0] = sgn * ty / tl;
+    out.nu[1] = -sgn * tx / tl;
+    if (occluded(top, tc, xw - tc, 1.0 - kDepthTol)) return false;  // the edge point is hidden
+    const Vec3 dir = mul(Rc, camera_ray_dir(s_.intr, out.u + kOutsidePx * out.nu[0], out.v + kOutsidePx * out.nu[1]));
+    const SingleHit h = hit_beyond_edge(top, tc, dir, xc.z * (1 + kDepthTol), c.mesh, E.face[2 * c.edge],
+                                        E.face[2 * c.edge + 1]);
+    if (!h.hit) return false;  // background behind: L_B - b = 0
+    Vec3 xwB, nwB;
+    if (!make_hit_record(top, s_, p_, h.mesh, h.face, h.b1, h.b2, dir, out.back, xwB, nwB)) return false;
+    out.back.visible = light_visibility(top, s_, p_, xwB, nwB);
+    const SampleEval eB = evaluate_sample(out.back, s_, p_, true);
+    if (!eB.valid) return false;
+    bool contributes = false;
+    for (int ch = 0; ch < 3; ++ch) contributes |= eB.L[ch] != s_.background[ch];
+    if (!contributes) return false;
+    out.front.x_rest = x;
+    out.front.n_rest = Vec3{};
+    out.front.mesh = c.mesh;
+    out.weight = primary_->weight;
+    return true;
+}
+
+void BoundaryTerms::plan_shadows() {
+    const TopLevel& top = top_;
     const Vec3 tc = p_.camera_t();
     std::vector<Candidate> cands;
     double budget = 0;  // rough image length of the shadow edges: the occluder's edges seen from the camera
@@ -331,87 +350,120 @@ void BoundaryTerms::sample_shadows(const TopLevel& top, const Poll& poll) {
             });
         }
     }
-    const Strata strata(cands, s_.edge_spp * budget);
-    counts_.shadow_edges = static_cast<int64_t>(cands.size());
-    counts_.shadow_samples = strata.count;
+    shadow_->strata = Strata(cands, s_.edge_spp * budget);
+    shadow_->cands = std::move(cands);
+    shadow_->key = mix64(s_.seed ^ kShadowStream);
+}
+
+bool BoundaryTerms::make_shadow(int64_t k, ShadowEdgeSample& out) const {
+    const TopLevel& top = top_;
+    const Vec3 tc = p_.camera_t();
+    const Strata& strata = shadow_->strata;
     const int64_t n = strata.count;
-    const uint64_t key = mix64(s_.seed ^ kShadowStream);
-    shadow_ = sample_in_parallel<ShadowEdgeSample>(n, s_.threads, poll, [&](int64_t k, ShadowEdgeSample& out) {
-        double lam;
-        const Candidate& c = cands[strata.locate(k, key, lam)];
-        const MeshBVH& mesh = top.mesh(c.mesh);
-        const MeshEdges& E = mesh.edges();
-        const Vec3 pl = p_.light_p(c.light);
-        out.light = c.light;
-        out.occluder = c.mesh;
-        out.e_rest = c.a + lam * (c.b - c.a);
-        out.edge_rest = c.b - c.a;
-        out.inward_rest = third_vertex(mesh, c.inside_face, E.vertex[2 * c.edge], E.vertex[2 * c.edge + 1]) - out.e_rest;
-        out.weight = strata.total / (static_cast<double>(n) * c.weight);
-        const Vec3 ew = to_world(s_, p_, c.mesh, out.e_rest);
-        if (occluded(top, pl, ew - pl, 1.0 - kDepthTol)) return false;  // the edge is itself in shadow
-        const Vec3 to_e = ew - pl;
-        const double dist = length(to_e);
-        const Vec3 dh = (1.0 / dist) * to_e, inw = mul(p_.mesh_R(c.mesh), out.inward_rest);
-        const Vec3 mperp = inw - dot(inw, dh) * dh;
-        const double ml = length(mperp);
-        if (!(ml > 0)) return false;
-        const Vec3 dir = to_e - (kOutsideAngle * dist / ml) * mperp;  // just outside the occluder, seen from the light
-        const SingleHit h = hit_beyond_edge(top, pl, dir, 1 + kDepthTol, c.mesh, E.face[2 * c.edge], E.face[2 * c.edge + 1]);
-        if (!h.hit) return false;
-        const Vec3 y_approx = pl + h.t * dir;
-        Vec3 xw, nw;
-        if (!make_hit_record(top, s_, p_, h.mesh, h.face, h.b1, h.b2, y_approx - tc, out.receiver, xw, nw))
-            return false;
-        if (!(point_light_term(xw, nw, pl, s_.light_rmin).g > 0)) return false;  // light and camera on opposite sides
-        if (occluded(top, tc, xw - tc, 1.0 - kDepthTol)) return false;  // the receiver point is hidden from the camera
-        const ShadowGeometry g = shadow_geometry(out, s_, p_);
-        if (!g.ok) return false;
-        const Projection& pr = g.rec.proj;
-        const double r = s_.filter.radius;
-        return pr.u > 0.5 - r && pr.u < s_.intr.width - 0.5 + r && pr.v > 0.5 - r && pr.v < s_.intr.height - 0.5 + r;
-    });
-    counts_.shadow_kept = static_cast<int64_t>(shadow_.size());
+    double lam;
+    const Candidate& c = shadow_->cands[strata.locate(k, shadow_->key, lam)];
+    const MeshBVH& mesh = top.mesh(c.mesh);
+    const MeshEdges& E = mesh.edges();
+    const Vec3 pl = p_.light_p(c.light);
+    out.light = c.light;
+    out.occluder = c.mesh;
+    out.e_rest = c.a + lam * (c.b - c.a);
+    out.edge_rest = c.b - c.a;
+    out.inward_rest = third_vertex(mesh, c.inside_face, E.vertex[2 * c.edge], E.vertex[2 * c.edge + 1]) - out.e_rest;
+    out.weight = strata.total / (static_cast<double>(n) * c.weight);
+    const Vec3 ew = to_world(s_, p_, c.mesh, out.e_rest);
+    if (occluded(top, pl, ew - pl, 1.0 - kDepthTol)) return false;  // the edge is itself in shadow
+    const Vec3 to_e = ew - pl;
+    const double dist = length(to_e);
+    const Vec3 dh = (1.0 / dist) * to_e, inw = mul(p_.mesh_R(c.mesh), out.inward_rest);
+    const Vec3 mperp = inw - dot(inw, dh) * dh;
+    const double ml = length(mperp);
+    if (!(ml > 0)) return false;
+    const Vec3 dir = to_e - (kOutsideAngle * dist / ml) * mperp;  // just outside the occluder, seen from the light
+    const SingleHit h = hit_beyond_edge(top, pl, dir, 1 + kDepthTol, c.mesh, E.face[2 * c.edge], E.face[2 * c.edge + 1]);
+    if (!h.hit) return false;
+    const Vec3 y_approx = pl + h.t * dir;
+    Vec3 xw, nw;
+    if (!make_hit_record(top, s_, p_, h.mesh, h.face, h.b1, h.b2, y_approx - tc, out.receiver, xw, nw))
+        return false;
+    if (!(point_light_term(xw, nw, pl, s_.light_rmin).g > 0)) return false;  // light and camera on opposite sides
+    if (occluded(top, tc, xw - tc, 1.0 - kDepthTol)) return false;  // the receiver point is hidden from the camera
+    const ShadowGeometry g = shadow_geometry(out, s_, p_);
+    if (!g.ok) return false;
+    const Projection& pr = g.rec.proj;
+    const double r = s_.filter.radius;
+    return pr.u > 0.5 - r && pr.u < s_.intr.width - 0.5 + r && pr.v > 0.5 - r && pr.v < s_.intr.height - 0.5 + r;
+}
+
+template <class Consume>
+void BoundaryTerms::for_each_primary(Consume&& consume) const {
+    const int64_t n = primary_->strata.count;
+    for (int64_t k0 = 0; k0 < n; k0 += kBatch) {
+        const auto batch = sample_in_parallel<PrimaryEdgeSample>(
+            k0, std::min(n, k0 + kBatch), s_.threads, poll_, [&](int64_t k, PrimaryEdgeSample& out) { return make_primary(k, out); });
+        for (const PrimaryEdgeSample& q : batch) consume(q);
+    }
+}
+
+template <class Consume>
+void BoundaryTerms::for_each_shadow(Consume&& consume) const {
+    const int64_t n = shadow_->strata.count;
+    for (int64_t k0 = 0; k0 < n; k0 += kBatch) {
+        const auto batch = sample_in_parallel<ShadowEdgeSample>(
+            k0, std::min(n, k0 + kBatch), s_.threads, poll_, [&](int64_t k, ShadowEdgeSample& out) { return make_shadow(k, out); });
+        for (const ShadowEdgeSample& q : batch) consume(q);
+    }
+}
+
+EdgeCounts BoundaryTerms::counts() const {
+    EdgeCounts c;
+    c.primary_edges = static_cast<int64_t>(primary_->cands.size());
+    c.primary_samples = primary_->strata.count;
+    c.shadow_edges = static_cast<int64_t>(shadow_->cands.size());
+    c.shadow_samples = shadow_->strata.count;
+    for_each_primary([&](const PrimaryEdgeSample&) { ++c.primary_kept; });
+    for_each_shadow([&](const ShadowEdgeSample&) { ++c.shadow_kept; });
+    return c;
 }
 
 void BoundaryTerms::add_gradient(const double* grad_image, ParamSet& out) const {
-    // Serial and in sample order: deterministic, and cheap next to the tracing.
-    for (const PrimaryEdgeSample& q : primary_) {
+    // Accumulated serially in sample order: deterministic, and cheap next to the tracing.
+    for_each_primary([&](const PrimaryEdgeSample& q) {
         const SampleEval eF = evaluate_sample(q.front, s_, p_, true), eB = evaluate_sample(q.back, s_, p_, true);
-        if (!eF.valid || !eB.valid) continue;
+        if (!eF.valid || !eB.valid) return;
         double G[3];
         gather(s_, footprint_at(s_.filter, q.u, q.v), grad_image, G);
         double f = 0;
         for (int c = 0; c < 3; ++c) f -= q.weight * G[c] * (eB.L[c] - s_.background[c]);
-        if (f == 0) continue;
+        if (f == 0) return;
         const double fu = f * q.nu[0], fv = f * q.nu[1];
         const Projection &pf = eF.proj, &pb = eB.proj;
         const Vec3 dF{fu * pf.du[0], fv * pf.dv[1], fu * pf.du[2] + fv * pf.dv[2]};
         const Vec3 dB{-fu * pb.du[0], -fv * pb.dv[1], -(fu * pb.du[2] + fv * pb.dv[2])};
         add_point_gradient(p_, q.front.mesh, eF.y, eF.xw, Vec3{}, dF, out);
         add_point_gradient(p_, q.back.mesh, eB.y, eB.xw, Vec3{}, dB, out);
-    }
-    for (const ShadowEdgeSample& q : shadow_) {
+    });
+    for_each_shadow([&](const ShadowEdgeSample& q) {
         const ShadowGeometry g = shadow_geometry(q, s_, p_);
-        if (!g.ok) continue;
+        if (!g.ok) return;
         double G[3];
         gather(s_, Footprint(s_.filter, g.rec.proj), grad_image, G);
         const double k = q.weight * g.sign * (G[0] * g.dL[0] + G[1] * g.dL[1] + G[2] * g.dL[2]);
-        if (k == 0) continue;
+        if (k == 0) return;
         // contribution k * cross(D pi delta, t_img) = Q . delta, delta = P_d w
         const Vec3 Q = (k * g.t_img[1]) * g.du_w + (-k * g.t_img[0]) * g.dv_w;
         const Vec3 r = Q - (dot(g.d, Q) / g.nd) * g.n;  // P_d^T Q
         for (int i = 0; i < 3; ++i) out.light_pos[3 * q.light + i] += (1 - g.s) * r[i];
         add_point_gradient(p_, q.occluder, q.e_rest - pivot_of(s_, q.occluder), g.e_w, g.s * r, Vec3{}, out);
         add_point_gradient(p_, q.receiver.mesh, g.rec.y, g.rec.xw, -r, Vec3{}, out);
-    }
+    });
 }
 
 void BoundaryTerms::add_tangent(const ParamSet& d, double* image) const {
     const ImageView view{image, s_.intr.width, 0, s_.intr.height};
-    for (const PrimaryEdgeSample& q : primary_) {
+    for_each_primary([&](const PrimaryEdgeSample& q) {
         const SampleEval eF = evaluate_sample(q.front, s_, p_, true), eB = evaluate_sample(q.back, s_, p_, true);
-        if (!eF.valid || !eB.valid) continue;
+        if (!eF.valid || !eB.valid) return;
         const Vec3 vF = point_motion(p_, d, q.front.mesh, eF.y, Vec3{}, eF.xw, Vec3{}).dxc;
         const Vec3 vB = point_motion(p_, d, q.back.mesh, eB.y, Vec3{}, eB.xw, Vec3{}).dxc;
         const Projection &pf = eF.proj, &pb = eB.proj;
@@ -421,10 +473,10 @@ void BoundaryTerms::add_tangent(const ParamSet& d, double* image) const {
         double value[3];
         for (int c = 0; c < 3; ++c) value[c] = -q.weight * (eB.L[c] - s_.background[c]) * vn;
         splat_rgb(footprint_at(s_.filter, q.u, q.v), value, view);
-    }
-    for (const ShadowEdgeSample& q : shadow_) {
+    });
+    for_each_shadow([&](const ShadowEdgeSample& q) {
         const ShadowGeometry g = shadow_geometry(q, s_, p_);
-        if (!g.ok) continue;
+        if (!g.ok) return;
         const Vec3 de = world_velocity(d, q.occluder, q.e_rest - pivot_of(s_, q.occluder));
         const Vec3 dy = world_velocity(d, q.receiver.mesh, g.rec.y);
         const Vec3 delta = g.project_on_receiver((1 - g.s) * d.light_p(q.light) + g.s * de - dy);
@@ -433,7 +485,7 @@ void BoundaryTerms::add_tangent(const ParamSet& d, double* image) const {
         double value[3];
         for (int c = 0; c < 3; ++c) value[c] = g.dL[c] * val;
         splat_rgb(Footprint(s_.filter, g.rec.proj), value, view);
-    }
+    });
 }
 
 }  // namespace tigd

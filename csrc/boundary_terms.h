@@ -11,6 +11,7 @@
 // side; y moves with the shadow ray through e, y_R with the receiver):
 //     dI_j += int W_j dL_l ((v_shadow - v_R) . nu_lit) ds,  dL_l = rho/pi I_l g_l(y)
 #pragma once
+#include <memory>
 #include <vector>
 
 #include "embree_scene.h"
@@ -40,24 +41,36 @@ struct EdgeCounts {
     int64_t shadow_edges = 0, shadow_samples = 0, shadow_kept = 0;
 };
 
+struct EdgePlan;
+
+// The terms `s` asks for (s.primary_edges, s.shadow_edges) at the pose p.
+// Construction finds the contour edges and how many samples each term
+// gets; the samples are traced in batches by each use and dropped, so
+// memory does not grow with edge_spp. All arguments must outlive this.
 class BoundaryTerms {
   public:
-    // Samples the terms `s` asks for (s.primary_edges, s.shadow_edges) at the pose p.
     BoundaryTerms(const TopLevel& top, const Settings& s, const ParamSet& p, const Poll& poll);
+    ~BoundaryTerms();
     // out += d/dparams of sum_j,c grad_image[j,c] * (boundary part of dI_j,c)
     void add_gradient(const double* grad_image, ParamSet& out) const;
     // image (H*W*3) += boundary part of dI along the tangent d
     void add_tangent(const ParamSet& d, double* image) const;
-    const EdgeCounts& counts() const { return counts_; }
+    EdgeCounts counts() const;  // traces the samples to count those kept
 
   private:
-    void sample_primary(const TopLevel& top, const Poll& poll);
-    void sample_shadows(const TopLevel& top, const Poll& poll);
+    void plan_primary();
+    void plan_shadows();
+    bool make_primary(int64_t k, PrimaryEdgeSample& out) const;  // false: sample k contributes nothing
+    bool make_shadow(int64_t k, ShadowEdgeSample& out) const;
+    template <class Consume>
+    void for_each_primary(Consume&& consume) const;
+    template <class Consume>
+    void for_each_shadow(Consume&& consume) const;
+    const TopLevel& top_;
     const Settings& s_;
     const ParamSet& p_;
-    std::vector<PrimaryEdgeSample> primary_;
-    std::vector<ShadowEdgeSample> shadow_;
-    EdgeCounts counts_;
+    const Poll& poll_;
+    std::unique_ptr<EdgePlan> primary_, shadow_;
 };
 
 }  // namespace tigd

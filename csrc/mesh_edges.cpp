@@ -64,6 +64,12 @@ MeshEdges build_mesh_edges(const std::vector<double>& vertices, const std::vecto
         return x.lo != y.lo ? x.lo < y.lo : (x.hi != y.hi ? x.hi < y.hi : x.face < y.face);
     });
     MeshEdges out;
+    out.face_normal.resize(3 * nf);
+    for (size_t f = 0; f < nf; ++f) {
+        const Vec3 a = vtx(vertices, faces[3 * f]);
+        const Vec3 n = cross(vtx(vertices, faces[3 * f + 1]) - a, vtx(vertices, faces[3 * f + 2]) - a);
+        for (int k = 0; k < 3; ++k) out.face_normal[3 * f + k] = n[k];
+    }
     bool closed = nf > 0, oriented = true;
     std::vector<int64_t> parent(nf);
     std::iota(parent.begin(), parent.end(), 0);

@@ -15,6 +15,7 @@ struct MeshEdges {
     std::vector<int64_t> face;     // 2 per edge; face[2e + 1] is kNone or kNonManifold when not a 2-face edge
     bool convex = false;           // closed, connected, consistently oriented, locally convex everywhere
     bool planar = false;           // every vertex in one plane
+    std::vector<double> face_normal;  // 3 per face, unnormalised (rest frame): contour tests need only signs
     int64_t size() const { return static_cast<int64_t>(vertex.size() / 2); }
 };
 

@@ -52,3 +52,32 @@ def test_cached_and_retraced_backward_agree_bit_for_bit(sphere, monkeypatch):
         (img * img).sum().backward()
         grads.append(t.grad.clone())
     assert torch.equal(grads[0], grads[1]) and torch.equal(grads[0], grads[2])
+
+
+EDGE_SCRIPT = textwrap.dedent("""
+    import os, resource, sys, torch
+    sys.path.insert(0, os.path.join({tests!r}, "..", "examples"))
+    import scenes, torchigd
+    sc = scenes.bunny_wall(32)
+    t = torch.zeros(2, 3, requires_grad=True)
+    img = torchigd.render(sc.meshes, sc.cam, {{"translation": t}}, lights=sc.lights, spp=1, terms="all",
+                          edge_spp=float(sys.argv[1]))
+    img.sum().backward()
+    e = torchigd.explain(sc.meshes, sc.cam, {{"translation": t}}, sc.lights, edge_spp=float(sys.argv[1]))
+    print(e.edges["primary_samples"] + e.edges["shadow_samples"])
+    print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
+""")
+
+
+def test_edge_samples_stream_in_batches_so_memory_does_not_grow_with_edge_spp():
+    import os
+
+    def run(edge_spp):
+        out = subprocess.run([sys.executable, "-c", EDGE_SCRIPT.format(tests=os.path.dirname(__file__)),
+                              str(edge_spp)], capture_output=True, text=True, check=True)
+        samples, mb = out.stdout.strip().splitlines()[-2:]
+        return int(samples), float(mb)
+
+    (n_low, low), (n_high, high) = run(16), run(4096)
+    assert n_high > 2_000_000 and n_high > 50 * n_low  # stored whole, these would take > 300 MB
+    assert high - low < 60, (low, high)
