@@ -10,8 +10,9 @@ mesh's translation.
 - Cost: the backward alone of each term choice (the boundary terms live
   there; the forward is the same for all), as ratios to the interior-only
   backward, and the forward+backward ratio of terms="auto" (interleaved
-  runs in one process, minimum of 20: this machine's timings spread by
-  +-30%).
+  runs in one process, minimum of 30: this machine's timings spread by
+  +-30%, and minima by about 5%); and the boundary terms' own work timed
+  alone, which is what auto adds.
 - Speed against accuracy: the relative error of the 3-vector gradient (RMS
   over seeds) against central finite differences of torchigd renders at
   1024 spp, for edge_spp 1..64, and for Mitsuba 3.9.1 direct_projective with
@@ -94,6 +95,22 @@ class Mitsuba:
         return self.m.loss_and_grad(seed)
 
 
+def edge_work_ms(sc, terms, repeat=30):
+    """Time of planning and tracing the boundary-term samples alone (explain's edge count does exactly that)."""
+    from torchigd import _tracer
+    from torchigd.params import resolve
+    from torchigd.rendering import _paramset, _settings
+    from torchigd.terms import choose
+
+    r = resolve({}, sc.meshes, sc.lights, sc.cam)
+    choice = choose(terms, sc.meshes, sc.lights, r.cam_t.numpy(), [x.numpy() for x in (r.R, r.t, r.light_pos)],
+                    {"t"})
+    st = _settings(sc.meshes, sc.cam, SPP, 0, "gaussian", 0.0, None, choice, 4.0)
+    p = _paramset(r.tensors())
+    bvhs = [m.bvh for m in sc.meshes]
+    return 1e3 * interleaved_times({"e": lambda: _tracer.edge_counts(bvhs, st, p)}, repeat=repeat)["e"]
+
+
 def grad_error(system, ref, seeds):
     errs = [np.linalg.norm(system.loss_and_grad(s)[1] - ref) / np.linalg.norm(ref) for s in seeds]
     return float(np.sqrt(np.mean(np.square(errs))))
@@ -119,19 +136,28 @@ def main():
     for name, sc in scene_list(size):
         systems = {c: Ours(sc, SPP, c) for c in CONFIGS}
         fns = {"forward": systems["interior"].forward, **{c: s.backward_only() for c, s in systems.items()}}
-        t = interleaved_times(fns, repeat=5 if args.quick else 20)
+        t = interleaved_times(fns, repeat=5 if args.quick else 30)
         chosen = torchigd.explain(sc.meshes, sc.cam, {"translation": torch.zeros(len(sc.meshes), 3)}, sc.lights)
         auto_total = (t["forward"] + t["auto"]) / (t["forward"] + t["interior"])
+        edge_all, edge_auto = edge_work_ms(sc, "all"), edge_work_ms(sc, "auto")
+        share = edge_auto * 1e-3 / (t["forward"] + t["interior"])
         cost_rows.append([name, f"{t['forward'] * 1e3:.1f}", f"{t['interior'] * 1e3:.1f}"]
                          + [f"{t[c] / t['interior']:.2f}" for c in CONFIGS[1:]]
-                         + [f"{auto_total:.3f}", ", ".join(chosen.terms[1:]) or "-"])
+                         + [f"{auto_total:.3f}", f"{edge_all:.2f} / {edge_auto:.2f}", f"+{share:.1%}",
+                            ", ".join(chosen.terms[1:]) or "-"])
         print(cost_rows[-1], flush=True)
     say(markdown_table(["scene", "forward ms", "backward ms, interior", "backward: primary / interior",
                         "shadow / interior", "all / interior", "auto / interior", "fwd+bwd: auto / interior",
-                        "auto chose"], cost_rows))
+                        "edge sampling ms: all / auto", "auto's edge work / interior fwd+bwd", "auto chose"],
+                       cost_rows))
     say()
     say("The image is the same for every choice (the boundary terms live in the backward only). "
-        "Goal: auto within 5% of interior (fwd+bwd) on black-background scenes that need no term.")
+        "Goal: auto within 5% of interior (fwd+bwd) on black-background scenes that need no term. Where auto "
+        "chooses no term it runs the interior code path itself (tests/test_boundary_terms.py checks the "
+        "gradients are bit-identical), so its ratio there is this machine's timing noise. 'edge sampling ms' "
+        "is the boundary terms' own work timed alone (contour edges, their samples and rays), for terms='all' and "
+        "for what auto chose; the next column is that work as a share of the interior forward+backward: the "
+        "noise-free estimate of what auto adds.")
 
     for name, sc in scene_list(size)[:2] + scene_list(size)[3:]:
         distance = 2.4

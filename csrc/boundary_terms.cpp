@@ -144,6 +144,14 @@ std::vector<T> sample_in_parallel(int64_t k0, int64_t k1, int threads, const Pol
     return all;
 }
 
+// Samples [0, n) traced in batches of kBatch (in parallel), each batch handed
+// to consume in sample order and dropped.
+template <class T, class Make, class Consume>
+void stream_samples(int64_t n, int threads, const Poll& poll, Make&& make, Consume&& consume) {
+    for (int64_t k0 = 0; k0 < n; k0 += kBatch)
+        for (const T& q : sample_in_parallel<T>(k0, std::min(n, k0 + kBatch), threads, poll, make)) consume(q);
+}
+
 // First hit along o + t dir beyond tnear that is not one of the faces of the
 // edge being sampled (rounding can put the ray on them at grazing angles).
 SingleHit hit_beyond_edge(const TopLevel& top, const Vec3& o, const Vec3& dir, double tnear, int mesh,
@@ -397,22 +405,16 @@ bool BoundaryTerms::make_shadow(int64_t k, ShadowEdgeSample& out) const {
 
 template <class Consume>
 void BoundaryTerms::for_each_primary(Consume&& consume) const {
-    const int64_t n = primary_->strata.count;
-    for (int64_t k0 = 0; k0 < n; k0 += kBatch) {
-        const auto batch = sample_in_parallel<PrimaryEdgeSample>(
-            k0, std::min(n, k0 + kBatch), s_.threads, poll_, [&](int64_t k, PrimaryEdgeSample& out) { return make_primary(k, out); });
-        for (const PrimaryEdgeSample& q : batch) consume(q);
-    }
+    stream_samples<PrimaryEdgeSample>(
+        primary_->strata.count, s_.threads, poll_, [&](int64_t k, PrimaryEdgeSample& out) { return make_primary(k, out); },
+        consume);
 }
 
 template <class Consume>
 void BoundaryTerms::for_each_shadow(Consume&& consume) const {
-    const int64_t n = shadow_->strata.count;
-    for (int64_t k0 = 0; k0 < n; k0 += kBatch) {
-        const auto batch = sample_in_parallel<ShadowEdgeSample>(
-            k0, std::min(n, k0 + kBatch), s_.threads, poll_, [&](int64_t k, ShadowEdgeSample& out) { return make_shadow(k, out); });
-        for (const ShadowEdgeSample& q : batch) consume(q);
-    }
+    stream_samples<ShadowEdgeSample>(
+        shadow_->strata.count, s_.threads, poll_, [&](int64_t k, ShadowEdgeSample& out) { return make_shadow(k, out); },
+        consume);
 }
 
 EdgeCounts BoundaryTerms::counts() const {

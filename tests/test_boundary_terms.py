@@ -216,3 +216,18 @@ def test_boundary_terms_stay_finite_at_the_extremes(case):
     (img * smooth_weight(32, 32)).sum().backward()
     for k, v in p.items():
         assert torch.isfinite(v.grad).all(), (case, k, v.grad)
+
+
+def test_batched_params_get_the_boundary_terms_of_each_element():
+    sc = scenes.bunny_wall(24)
+    w = smooth_weight(24, 24)
+    offsets = [torch.zeros(2, 3, dtype=F64), torch.tensor([[0.05, 0, 0], [0, 0, 0]], dtype=F64)]
+    singles = []
+    for o in offsets:
+        t = o.clone().requires_grad_(True)
+        (torchigd.render(sc.meshes, sc.cam, {"translation": t}, lights=sc.lights, spp=4) * w).sum().backward()
+        singles.append(t.grad)
+    tb = torch.stack(offsets).requires_grad_(True)
+    (torchigd.render(sc.meshes, sc.cam, {"translation": tb}, lights=sc.lights, spp=4) * w).sum().backward()
+    for b in range(2):
+        assert torch.allclose(tb.grad[b], singles[b], rtol=1e-12, atol=1e-15)
