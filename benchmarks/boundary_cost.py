@@ -15,7 +15,7 @@ mesh's translation.
   alone, which is what auto adds.
 - Speed against accuracy: the relative error of the 3-vector gradient (RMS
   over seeds) against central finite differences of torchigd renders at
-  1024 spp, for edge_spp 1..64, and for Mitsuba 3.9.1 direct_projective with
+  1024 spp, for terms="auto" with edge_spp 1..64, and for Mitsuba 3.9.1 direct_projective with
   sppc=16 and its primary (sppp) and indirect/shadow (sppi) terms.
 
 Writes benchmarks/results_boundary.md and benchmarks/boundary_time_vs_error.png.
@@ -168,7 +168,7 @@ def main():
         say()
         say(f"Finite-difference reference ({ref_spp} spp): {np.array2string(ref, precision=5)}, "
             f"standard error {np.array2string(se, precision=5)}")
-        systems = [Ours(sc, SPP, "interior")] + [Ours(sc, SPP, "all", e) for e in (1, 4, 16, 64)]
+        systems = [Ours(sc, SPP, "interior")] + [Ours(sc, SPP, "auto", e) for e in (1, 4, 16, 64)]
         if why_not is None:
             systems += [Mitsuba(sc, size, SPP, 0, 0), Mitsuba(sc, size, SPP, SPP, 0), Mitsuba(sc, size, SPP, SPP, SPP)]
         times = interleaved_times({s.name: s.loss_and_grad for s in systems}, repeat=3)

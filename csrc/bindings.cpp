@@ -119,7 +119,8 @@ PYBIND11_MODULE(_tracer, m) {
     py::class_<Settings>(m, "Settings")
         .def(py::init([](int width, int height, double fx, double fy, double cx, double cy, int filter, int spp,
                          uint64_t seed, DArray background, DArray pivots, double light_rmin, double ray_eps,
-                         double grazing_cos, int threads, bool primary_edges, bool shadow_edges, double edge_spp) {
+                         double grazing_cos, int threads, bool primary_edges, bool shadow_edges, double edge_spp,
+                         std::vector<uint8_t> primary_meshes, std::vector<uint8_t> shadow_meshes) {
                  Settings s;
                  s.intr = Intrinsics{width, height, fx, fy, cx, cy};
                  s.filter = Filter::make(filter);
@@ -134,12 +135,19 @@ PYBIND11_MODULE(_tracer, m) {
                  s.primary_edges = primary_edges;
                  s.shadow_edges = shadow_edges;
                  s.edge_spp = edge_spp;
+                 const size_t M = s.pivots.size() / 3;
+                 if ((!primary_meshes.empty() && primary_meshes.size() != M) ||
+                     (!shadow_meshes.empty() && shadow_meshes.size() != M))
+                     throw std::invalid_argument("primary_meshes / shadow_meshes: one flag per mesh");
+                 s.primary_meshes = std::move(primary_meshes);
+                 s.shadow_meshes = std::move(shadow_meshes);
                  return s;
              }),
              py::arg("width"), py::arg("height"), py::arg("fx"), py::arg("fy"), py::arg("cx"), py::arg("cy"),
              py::arg("filter"), py::arg("spp"), py::arg("seed"), py::arg("background"), py::arg("pivots"),
              py::arg("light_rmin"), py::arg("ray_eps"), py::arg("grazing_cos"), py::arg("threads"),
-             py::arg("primary_edges") = false, py::arg("shadow_edges") = false, py::arg("edge_spp") = 4.0)
+             py::arg("primary_edges") = false, py::arg("shadow_edges") = false, py::arg("edge_spp") = 4.0,
+             py::arg("primary_meshes") = std::vector<uint8_t>{}, py::arg("shadow_meshes") = std::vector<uint8_t>{})
         .def_property_readonly("band", [](const Settings& s) { return s.filter.band(); });
 
     py::class_<ParamSet>(m, "ParamSet")

@@ -15,6 +15,10 @@ constexpr double kOutsidePx = 1e-3;     // image offset of the ray that finds B 
 constexpr double kOutsideAngle = 1e-5;  // angular offset of the light ray that passes just outside an occluder
 constexpr double kDepthTol = 1e-3;      // relative gap within which a surface does not hide an edge point
 constexpr int64_t kMaxSamples = int64_t{1} << 24;
+// Shadow samples per unit of budget (the occluder edges' projected length times
+// edge_spp): a third or less of them reach a receiver visible from the camera,
+// and the shadow term is often the larger one (tests/test_boundary_terms.py).
+constexpr double kShadowOversampling = 4.0;
 constexpr int64_t kBatch = int64_t{1} << 16;  // samples traced, used and dropped at a time: memory stays bounded
 constexpr int kChunk = 256;
 constexpr uint64_t kPrimaryStream = 0x9C6E8F1D2A3B4C5Dull, kShadowStream = 0x1F2E3D4C5B6A7988ull;
@@ -246,6 +250,7 @@ void BoundaryTerms::plan_primary() {
     const double hx = s_.intr.width - 0.5 + r, hy = s_.intr.height - 0.5 + r;
     std::vector<Candidate> cands;
     for (int m = 0; m < top.num_meshes(); ++m) {
+        if (!Settings::selected(s_.primary_meshes, m)) continue;
         const MeshBVH& mesh = top.mesh(m);
         const MeshEdges& E = mesh.edges();
         for_each_contour_edge(mesh, to_rest(s_, p_, m, tc), [&](int64_t e, uint32_t inside) {
@@ -334,6 +339,7 @@ void BoundaryTerms::plan_shadows() {
     for (int l = 0; l < p_.num_lights; ++l) {
         const Vec3 pl = p_.light_p(l);
         for (int m = 0; m < top.num_meshes(); ++m) {
+            if (!Settings::selected(s_.shadow_meshes, m)) continue;
             const MeshBVH& mesh = top.mesh(m);
             const MeshEdges& E = mesh.edges();
             const Vec3 eye = to_rest(s_, p_, m, pl);
@@ -358,7 +364,7 @@ void BoundaryTerms::plan_shadows() {
             });
         }
     }
-    shadow_->strata = Strata(cands, s_.edge_spp * budget);
+    shadow_->strata = Strata(cands, kShadowOversampling * s_.edge_spp * budget);
     shadow_->cands = std::move(cands);
     shadow_->key = mix64(s_.seed ^ kShadowStream);
 }

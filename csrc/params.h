@@ -71,6 +71,11 @@ struct Settings {
     bool primary_edges = false;  // occlusion boundaries seen from the camera
     bool shadow_edges = false;   // shadow boundaries of the point lights
     double edge_spp = 4;         // edge samples per pixel of (projected) edge length
+    // Meshes whose contour edges each term samples (1 = yes), from the scene
+    // analysis (torchigd/terms.py): a mesh that cannot hide or shadow anything
+    // has none worth sampling. Empty: every mesh.
+    std::vector<uint8_t> primary_meshes, shadow_meshes;
+    static bool selected(const std::vector<uint8_t>& mask, int m) { return mask.empty() || mask[m] != 0; }
 };
 
 // What the backward and shade() need of one traced sample that hit a mesh.

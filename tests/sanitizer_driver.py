@@ -18,10 +18,10 @@ def params(M, L, t=None):
                       cam_R=np.diag([1.0, -1.0, -1.0]), cam_t=np.array([0.0, 0.0, 3.0]))
 
 
-def settings(w, h, filt, spp, M):
+def settings(w, h, filt, spp, M, edges=False):
     return T.Settings(width=w, height=h, fx=w * 1.2, fy=w * 1.2, cx=w / 2, cy=h / 2, filter=filt, spp=spp, seed=3,
                       background=np.array([0.1, 0.2, 0.3]), pivots=np.zeros((M, 3)), light_rmin=1e-4, ray_eps=1e-5,
-                      grazing_cos=1e-3, threads=2)
+                      grazing_cos=1e-3, threads=2, primary_edges=edges, shadow_edges=edges, edge_spp=8.0)
 
 
 # a tetrahedron plus degenerate faces
@@ -37,8 +37,8 @@ for bad in (np.array([[0, 1, 9]]), np.array([[0, 1]])):
 
 for (w, h) in ((1, 1), (7, 3), (33, 17)):
     for filt in (0, 1, 2):
-        for budget in (0, 1, 1 << 26):
-            s = settings(w, h, filt, 3, 2)
+        for budget, edges in ((0, False), (1, True), (1 << 26, True)):
+            s = settings(w, h, filt, 3, 2, edges)
             p = params(2, 2, t=np.array([[0.0, 0, 0], [0.5, 0.2, -0.3]]))
             img, cache = T.render_image([mesh, mesh], s, p, budget)
             g = T.render_gradient([mesh, mesh], s, p, np.ones((h, w, 3)), cache)
@@ -50,6 +50,22 @@ for (w, h) in ((1, 1), (7, 3), (33, 17)):
             T.shade_tangent(recs, s, p2, params(2, 2))
             T.shade_gradient(recs, s, p2, np.ones((h, w, 3)))
             T.trace_rays_only([mesh, mesh], s, p)
+# boundary terms: an open quad (boundary edges) behind the tetrahedron, the camera between, an edge crossing
+# behind the camera, and the topology flags
+Q = np.array([[-4, -4, -2], [4, -4, -2], [4, 4, -2], [-4, 4, -2.0]])
+quad = T.MeshBVH(Q, np.array([[0, 1, 2], [0, 2, 3]]))
+assert quad.is_planar and not quad.is_convex and quad.num_edges == 5 and not mesh.is_convex
+for cam_z in (3.0, 0.5, -1.5):
+    s = settings(16, 12, 2, 1, 2, True)
+    p = params(2, 2)
+    p = T.ParamSet(meshes=2, lights=2, R=np.tile(np.eye(3), (2, 1, 1)), t=np.zeros((2, 3)), albedo=np.full((2, 3), 0.7),
+                   light_pos=np.array([[1.0, 2.0, 3.0], [0.0, 0.0, -2.0]]), light_I=np.full((2, 3), 10.0),
+                   cam_R=np.diag([1.0, -1.0, -1.0]), cam_t=np.array([0.0, 0.0, cam_z]))
+    c = T.edge_counts([mesh, quad], s, p)
+    print(cam_z, dict(c))
+    g = T.render_gradient([mesh, quad], s, p, np.ones((12, 16, 3)))
+    d = T.render_tangent([mesh, quad], s, p, params(2, 2))
+    assert np.all(np.isfinite(d)) and all(np.all(np.isfinite(v)) for v in g.values()), (cam_z, c)
 # moved far: samples behind the camera and outside the image
 s = settings(9, 9, 2, 2, 1)
 recs = T.trace_records([mesh], s, params(1, 1))

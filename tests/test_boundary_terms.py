@@ -134,7 +134,10 @@ def test_explain_reports_the_terms_and_why():
     sc = scenes.bunny_wall(32)
     e = torchigd.explain(sc.meshes, sc.cam, {"translation": torch.zeros(2, 3)}, sc.lights)
     assert e.terms == ["interior", "primary", "shadow"]
-    assert any("meshes 0 and 1 can overlap" in r for r in e.reasons)
+    assert any("mesh 0 can hide mesh 1 in the view" in r for r in e.reasons)
+    assert not any("mesh 1 can hide mesh 0" in r for r in e.reasons)  # the bunny is on the camera's side of the wall
+    assert any("light 0, mesh 0 can shadow mesh 1" in r for r in e.reasons)
+    assert not any("mesh 1 can shadow mesh 0" in r for r in e.reasons)
     assert any("mesh 0 is not convex" in r for r in e.reasons)
     assert e.edges["primary_kept"] > 0 and e.edges["shadow_kept"] > 0
     assert "primary:" in str(e) and "shadow:" in str(e)
@@ -148,6 +151,17 @@ def test_explain_reports_the_terms_and_why():
                             terms="interior").terms == ["interior"]
     grad = {"translation": torch.zeros(2, 3, requires_grad=True), "albedo": torch.ones(2, 3)}
     assert torchigd.explain(sc.meshes, sc.cam, grad, sc.lights).differentiated == ["translation"]
+
+
+def test_auto_samples_only_the_edges_of_meshes_that_can_hide_or_shadow_something():
+    sc = scenes.sphere_floor(32)
+    p = {"translation": torch.zeros(2, 3)}
+    auto, every = (torchigd.explain(sc.meshes, sc.cam, p, sc.lights, terms=t) for t in ("auto", "all"))
+    assert auto.terms == every.terms == ["interior", "primary", "shadow"]
+    # the floor's four boundary edges are skipped: nothing lies beneath it, and the light is above it
+    assert auto.edges["shadow_edges"] == every.edges["shadow_edges"] - 4
+    assert auto.edges["shadow_kept"] > 0.5 * every.edges["shadow_kept"]
+    assert auto.edges["shadow_samples"] < every.edges["shadow_samples"]
 
 
 def test_auto_skips_shadows_of_meshes_that_cannot_reach_one_another():

@@ -57,7 +57,14 @@ def _settings(meshes, camera, spp, seed, filter, background, threads, choice=Non
         grazing_cos=GRAZING_COS, threads=threads,
         primary_edges=bool(choice and choice.primary), shadow_edges=bool(choice and choice.shadow),
         edge_spp=float(edge_spp),
+        primary_meshes=_mask(choice.primary_meshes if choice else None),
+        shadow_meshes=_mask(choice.shadow_meshes if choice else None),
     )
+
+
+def _mask(flags):
+    """Per-mesh flags for the C++ Settings; an empty list means every mesh."""
+    return [] if flags is None else [1 if f else 0 for f in flags]
 
 
 def _scene_scale(meshes) -> float:

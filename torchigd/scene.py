@@ -99,6 +99,15 @@ class Mesh:
         """Rest-frame bounding box (min, max)."""
         return self._bounds
 
+    def plane(self):
+        """(point, unit normal) of the rest-frame plane holding every vertex, or None if the mesh is not planar."""
+        if not self.bvh.is_planar:
+            return None
+        tri = self.vertices[self.faces]
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        k = int(np.argmax(np.linalg.norm(n, axis=1)))
+        return tri[k, 0], n[k] / np.linalg.norm(n[k])
+
     def __repr__(self):
         return f"Mesh(vertices={len(self.vertices)}, faces={len(self.faces)}, albedo={self.albedo.tolist()})"
 

@@ -31,6 +31,9 @@ class TermChoice:
     primary: bool
     shadow: bool
     reasons: list = field(default_factory=list)
+    # per mesh: whether its contour edges are sampled (None: every mesh)
+    primary_meshes: list | None = None
+    shadow_meshes: list | None = None
 
     @property
     def names(self) -> list:
@@ -52,15 +55,19 @@ def differentiated(tensor: torch.Tensor) -> bool:
     return getattr(fwAD, "_current_level", -1) >= 0 and fwAD.unpack_dual(tensor).tangent is not None
 
 
-def _spheres(meshes, R, t):
-    """World bounding spheres (centre, radius) of the meshes at their current poses."""
+def _placed(meshes, R, t):
+    """Per mesh at its current pose: world bounding sphere (centre, radius),
+    world bounding-box corners, and for a planar mesh its world plane (point, normal)."""
     out = []
     for m, Rm, tm in zip(meshes, R, t):
         lo, hi = m.bounds()
         corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
         world = (corners - m.pivot) @ Rm.T + m.pivot + tm
         centre = world.mean(axis=0)
-        out.append((centre, float(np.linalg.norm(world - centre, axis=1).max())))
+        plane = m.plane()
+        if plane is not None:
+            plane = (Rm @ (plane[0] - m.pivot) + m.pivot + tm, Rm @ plane[1])
+        out.append(((centre, float(np.linalg.norm(world - centre, axis=1).max())), world, plane))
     return out
 
 
@@ -74,6 +81,26 @@ def overlap_seen_from(eye, a, b) -> bool:
     cos = float(np.dot(da, db)) / (la * lb)
     angle = math.acos(max(-1.0, min(1.0, cos)))
     return angle < math.asin(min(1.0, ra / la)) + math.asin(min(1.0, rb / lb))
+
+
+def can_hide(eye, front, back) -> bool:
+    """Whether mesh ``front`` can lie between ``eye`` and part of mesh ``back``
+    (conservative): their spheres overlap as seen from the eye, ``front`` is
+    not wholly farther than ``back``, and if ``front`` is planar, ``back`` is
+    not wholly on the eye's side of its plane."""
+    (sf, _, plane), (sb, corners_b, _) = front, back
+    if not overlap_seen_from(eye, sf, sb):
+        return False
+    (cf, rf), (cb, rb) = sf, sb
+    if np.linalg.norm(cf - eye) - rf > np.linalg.norm(cb - eye) + rb:
+        return False
+    if plane is not None:
+        p0, n = plane
+        eye_side = float(np.dot(n, eye - p0))
+        back_sides = (corners_b - p0) @ n  # signed distances of back's bounding-box corners
+        if eye_side != 0 and bool(np.all(back_sides * math.copysign(1.0, eye_side) > 0)):
+            return False  # back lies wholly on the eye's side of the plane
+    return True
 
 
 def choose(terms, meshes, lights, cam_centre, tensors, moving) -> TermChoice:
@@ -91,38 +118,42 @@ def choose(terms, meshes, lights, cam_centre, tensors, moving) -> TermChoice:
     lights_move = "light_pos" in moving
     if not (geometry_moves or lights_move):
         return TermChoice(False, False, ["no pose or light position is differentiated: boundaries do not move"])
-    spheres = _spheres(meshes, R, t)
+    placed = _placed(meshes, R, t)
     concave = [i for i, m in enumerate(meshes) if not (m.bvh.is_convex or m.bvh.is_planar)]
+    M = len(meshes)
     reasons = []
 
-    def pairs_seen_from(eye):
-        return [(i, j) for i in range(len(spheres)) for j in range(i + 1, len(spheres))
-                if overlap_seen_from(eye, spheres[i], spheres[j])]
+    def hiders(eye):
+        """Meshes that can hide another (or themselves) seen from eye, and the pairs (front, back)."""
+        pairs = [(i, j) for i in range(M) for j in range(M) if i != j and can_hide(eye, placed[i], placed[j])]
+        return [i in concave or any(p[0] == i for p in pairs) for i in range(M)], pairs
 
-    primary = False
+    primary, primary_meshes = False, None
     if geometry_moves:
-        overlaps = pairs_seen_from(cam_centre)
-        primary = bool(concave or overlaps)
+        primary_meshes, pairs = hiders(cam_centre)
+        primary = any(primary_meshes)
         reasons += [f"primary: mesh {i} is not convex, it can hide parts of itself" for i in concave]
-        reasons += [f"primary: meshes {i} and {j} can overlap in the view" for i, j in overlaps]
+        reasons += [f"primary: mesh {i} can hide mesh {j} in the view" for i, j in pairs]
         if not primary:
             reasons.append("primary: off, only the constant background lies behind every silhouette "
                            "(the interior term is exact there)")
     else:
         reasons.append("primary: off, no mesh or camera pose is differentiated")
 
-    shadow = False
+    shadow, shadow_meshes = False, None
     if not lights:
         reasons.append("shadow: off, no lights")
     elif not (mesh_moves or lights_move):
         reasons.append("shadow: off, only the camera moves (shadows stay on their receivers)")
     else:
+        shadow_meshes = [False] * M
         for li, p in enumerate(light_pos):
-            overlaps = pairs_seen_from(p)
-            if concave:
-                reasons += [f"shadow: light {li}, mesh {i} is not convex, it can shadow itself" for i in concave]
-            reasons += [f"shadow: light {li}, meshes {i} and {j} can shadow one another" for i, j in overlaps]
-            shadow = shadow or bool(concave or overlaps)
+            casters, pairs = hiders(p)
+            shadow_meshes = [a or b for a, b in zip(shadow_meshes, casters)]
+            reasons += [f"shadow: light {li}, mesh {i} is not convex, it can shadow itself" for i in concave]
+            reasons += [f"shadow: light {li}, mesh {i} can shadow mesh {j}" for i, j in pairs]
+        shadow = any(shadow_meshes)
         if not shadow:
             reasons.append("shadow: off, no mesh can cast a shadow on another or on itself")
-    return TermChoice(primary, shadow, reasons)
+    return TermChoice(primary, shadow, reasons, primary_meshes if primary else None,
+                      shadow_meshes if shadow else None)
