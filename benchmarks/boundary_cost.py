@@ -99,12 +99,10 @@ def edge_work_ms(sc, terms, repeat=30):
     """Time of planning and tracing the boundary-term samples alone (explain's edge count does exactly that)."""
     from torchigd import _tracer
     from torchigd.params import resolve
-    from torchigd.rendering import _paramset, _settings
-    from torchigd.terms import choose
+    from torchigd.rendering import _paramset, _settings, choose_terms
 
     r = resolve({}, sc.meshes, sc.lights, sc.cam)
-    choice = choose(terms, sc.meshes, sc.lights, r.cam_t.numpy(), [x.numpy() for x in (r.R, r.t, r.light_pos)],
-                    {"t"})
+    choice = choose_terms(terms, sc.meshes, sc.lights, r, moving={"t"})  # the translations are differentiated
     st = _settings(sc.meshes, sc.cam, SPP, 0, "gaussian", 0.0, None, choice, 4.0)
     p = _paramset(r.tensors())
     bvhs = [m.bvh for m in sc.meshes]

@@ -5,9 +5,9 @@ from dataclasses import dataclass
 
 from . import _checks
 from .params import KEYS, resolve, split_batch
-from .rendering import _paramset, _settings, _tracer
+from .rendering import _paramset, _settings, _tracer, choose_terms
 from .scene import as_light_list, as_mesh_list
-from .terms import check_terms, choose, differentiated
+from .terms import check_terms, differentiated
 
 # params keys -> the resolved tensors they move
 _RESOLVED = {"translation": "t", "rotation": "R", "camera_translation": "cam_t", "camera_rotation": "cam_R",
@@ -60,9 +60,7 @@ def explain(meshes, cam, params=None, lights=(), *, terms="auto", wrt=None, spp=
         if k not in KEYS:
             raise ValueError(f"wrt: {k!r} is not a params key (expected some of {list(KEYS)})")
     r = resolve({k: v.detach() for k, v in params.items()}, meshes, lights, cam)
-    moving = {_RESOLVED[k] for k in wrt}
-    arrays = [x.numpy() for x in (r.R, r.t, r.light_pos)]
-    choice = choose(terms, meshes, lights, r.cam_t.numpy(), arrays, moving)
+    choice = choose_terms(terms, meshes, lights, r, moving={_RESOLVED[k] for k in wrt})
     settings = _settings(meshes, cam, spp, seed, filter, background, None, choice, edge_spp)
     edges = dict(_tracer().edge_counts([m.bvh for m in meshes], settings, _paramset(r.tensors())))
     return Explanation(choice.names, choice.reasons, wrt, edges)

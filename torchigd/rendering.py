@@ -38,8 +38,8 @@ def _tracer():
     return t
 
 
-def _settings(meshes, camera, spp, seed, filter, background, threads, choice=None, edge_spp=4.0):
-    """The C++ Settings; ``choice`` (a terms.TermChoice) switches the boundary terms on."""
+def _settings_args(meshes, camera, spp, seed, filter, background, threads) -> dict:
+    """Validates the render options (once per call) into the C++ Settings' arguments."""
     if not isinstance(camera, Camera):
         raise TypeError(f"cam: expected a torchigd.Camera, got {type(camera).__name__}")
     spp = _checks.positive_int(spp, "spp", _checks.MAX_SPP)
@@ -50,16 +50,26 @@ def _settings(meshes, camera, spp, seed, filter, background, threads, choice=Non
     background = _checks.bounded(_checks.rgb(background, "background"), "background", _checks.MAX_RADIOMETRIC)
     threads = 0 if threads is None else _checks.positive_int(threads, "threads")
     scale = _scene_scale(meshes)
-    return _tracer().Settings(
+    return dict(
         width=camera.width, height=camera.height, fx=camera.fx, fy=camera.fy, cx=camera.cx, cy=camera.cy,
         filter=FILTERS[filter], spp=spp, seed=int(seed) & (2**64 - 1), background=background,
         pivots=np.stack([m.pivot for m in meshes]), light_rmin=LIGHT_RMIN_REL * scale, ray_eps=RAY_EPS_REL * scale,
         grazing_cos=GRAZING_COS, threads=threads,
-        primary_edges=bool(choice and choice.primary), shadow_edges=bool(choice and choice.shadow),
-        edge_spp=float(edge_spp),
-        primary_meshes=_mask(choice.primary_meshes if choice else None),
+    )
+
+
+def _make_settings(args: dict, choice=None, edge_spp=4.0):
+    """The C++ Settings from validated arguments; ``choice`` (a terms.TermChoice) switches the boundary terms on."""
+    return _tracer().Settings(
+        **args, primary_edges=bool(choice and choice.primary), shadow_edges=bool(choice and choice.shadow),
+        edge_spp=float(edge_spp), primary_meshes=_mask(choice.primary_meshes if choice else None),
         shadow_meshes=_mask(choice.shadow_meshes if choice else None),
     )
+
+
+def _settings(meshes, camera, spp, seed, filter, background, threads, choice=None, edge_spp=4.0):
+    """Validated C++ Settings in one step (trace, explain, the benchmarks)."""
+    return _make_settings(_settings_args(meshes, camera, spp, seed, filter, background, threads), choice, edge_spp)
 
 
 def _mask(flags):
@@ -222,22 +232,23 @@ def render(meshes, cam, params=None, *, lights=(), spp=16, seed=0, filter="gauss
     lights = as_light_list(lights)
     terms = check_terms(terms)
     edge_spp = _checks.non_negative_float(edge_spp, "edge_spp", _checks.MAX_SPP)
-    _settings(meshes, cam, spp, seed, filter, background, threads)  # validates before any tracing
+    args = _settings_args(meshes, cam, spp, seed, filter, background, threads)
     bvhs = [m.bvh for m in meshes]
 
     def one(p, batch_size):
         r = resolve(p, meshes, lights, cam)
-        choice = choose_terms(terms, meshes, lights, r)
-        settings = _settings(meshes, cam, spp, seed, filter, background, threads, choice, edge_spp)
+        settings = _make_settings(args, choose_terms(terms, meshes, lights, r), edge_spp)
         samples = _Retrace(bvhs, settings, cache_share=1.0 / batch_size)
         return _finish(_EstimatorFunction.apply(samples, filter == "box", r.dtype == torch.float32, *r.tensors()), r)
 
     return _over_batch(one, params, meshes, lights)
 
 
-def choose_terms(terms, meshes, lights, r: Resolved):
-    """The boundary terms of one render: terms.choose on the resolved tensors."""
-    moving = {k for k, x in zip(_GRAD_KEYS, r.tensors()) if differentiated(x)}
+def choose_terms(terms, meshes, lights, r: Resolved, moving=None):
+    """The boundary terms of one render: terms.choose on the resolved tensors. ``moving``: the
+    resolved keys treated as differentiated (default: those a gradient will flow through)."""
+    if moving is None:
+        moving = {k for k, x in zip(_GRAD_KEYS, r.tensors()) if differentiated(x)}
     arrays = [x.detach().numpy() for x in (r.R, r.t, r.light_pos)]
     return choose(terms, meshes, lights, r.cam_t.detach().numpy(), arrays, moving)
 

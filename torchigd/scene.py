@@ -50,6 +50,7 @@ class Mesh:
             _checks.vec3(pivot, "pivot"), "pivot", _checks.MAX_COORD)
         self._bounds = (self.vertices.min(axis=0), self.vertices.max(axis=0))
         self._bvh = None
+        self._plane = False
         self._lock = threading.Lock()
 
     @classmethod
@@ -101,12 +102,15 @@ class Mesh:
 
     def plane(self):
         """(point, unit normal) of the rest-frame plane holding every vertex, or None if the mesh is not planar."""
-        if not self.bvh.is_planar:
-            return None
-        tri = self.vertices[self.faces]
-        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        k = int(np.argmax(np.linalg.norm(n, axis=1)))
-        return tri[k, 0], n[k] / np.linalg.norm(n[k])
+        if self._plane is False:  # not computed yet (the scene analysis asks on every render)
+            plane = None
+            if self.bvh.is_planar:
+                tri = self.vertices[self.faces]
+                n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+                k = int(np.argmax(np.linalg.norm(n, axis=1)))
+                plane = (tri[k, 0], n[k] / np.linalg.norm(n[k]))
+            self._plane = plane
+        return self._plane
 
     def __repr__(self):
         return f"Mesh(vertices={len(self.vertices)}, faces={len(self.faces)}, albedo={self.albedo.tolist()})"
