@@ -401,12 +401,13 @@ bool BoundaryTerms::make_shadow(int64_t k, ShadowEdgeSample& out) const {
     if (!make_hit_record(top, s_, p_, h.mesh, h.face, h.b1, h.b2, y_approx - tc, out.receiver, xw, nw))
         return false;
     if (!(point_light_term(xw, nw, pl, s_.light_rmin).g > 0)) return false;  // light and camera on opposite sides
-    if (occluded(top, tc, xw - tc, 1.0 - kDepthTol)) return false;  // the receiver point is hidden from the camera
     const ShadowGeometry g = shadow_geometry(out, s_, p_);
     if (!g.ok) return false;
     const Projection& pr = g.rec.proj;
-    const double r = s_.filter.radius;
-    return pr.u > 0.5 - r && pr.u < s_.intr.width - 0.5 + r && pr.v > 0.5 - r && pr.v < s_.intr.height - 0.5 + r;
+    const double r = s_.filter.radius;  // beyond the filter's reach of the image: no pixel sees it
+    if (!(pr.u > 0.5 - r && pr.u < s_.intr.width - 0.5 + r && pr.v > 0.5 - r && pr.v < s_.intr.height - 0.5 + r))
+        return false;
+    return !occluded(top, tc, xw - tc, 1.0 - kDepthTol);  // the receiver point must be visible from the camera
 }
 
 template <class Consume>
