@@ -171,13 +171,6 @@ SingleHit hit_beyond_edge(const TopLevel& top, const Vec3& o, const Vec3& dir, d
     return SingleHit{};
 }
 
-Footprint footprint_at(const Filter& f, double u, double v) {
-    Projection at;
-    at.u = u;
-    at.v = v;
-    return Footprint(f, at);
-}
-
 // G_c = sum_j grad_image[j, c] W_j(u, v)
 void gather(const Settings& s, const Footprint& fp, const double* grad_image, double G[3]) {
     const int W = s.intr.width;
@@ -441,7 +434,7 @@ void BoundaryTerms::add_gradient(const double* grad_image, ParamSet& out) const 
         const SampleEval eF = evaluate_sample(q.front, s_, p_, true), eB = evaluate_sample(q.back, s_, p_, true);
         if (!eF.valid || !eB.valid) return;
         double G[3];
-        gather(s_, footprint_at(s_.filter, q.u, q.v), grad_image, G);
+        gather(s_, Footprint(s_.filter, q.u, q.v), grad_image, G);
         double f = 0;
         for (int c = 0; c < 3; ++c) f -= q.weight * G[c] * (eB.L[c] - s_.background[c]);
         if (f == 0) return;
@@ -481,7 +474,7 @@ void BoundaryTerms::add_tangent(const ParamSet& d, double* image) const {
         const double vn = q.nu[0] * du + q.nu[1] * dv;
         double value[3];
         for (int c = 0; c < 3; ++c) value[c] = -q.weight * (eB.L[c] - s_.background[c]) * vn;
-        splat_rgb(footprint_at(s_.filter, q.u, q.v), value, view);
+        splat_rgb(Footprint(s_.filter, q.u, q.v), value, view);
     });
     for_each_shadow([&](const ShadowEdgeSample& q) {
         const ShadowGeometry g = shadow_geometry(q, s_, p_);

@@ -10,6 +10,7 @@
 
 #include "embree_scene.h"
 #include "params.h"
+#include "ray_packet.h"
 
 namespace tigd {
 
@@ -96,7 +97,7 @@ inline uint64_t light_visibility(const TopLevel& top, const Settings& s, const P
         const Vec3 lp = p.light_p(l);
         if (!(dot(nw, lp - xw) > 0)) continue;
         const Vec3 o = shadow_origin(s, xw, nw);
-        if (!occluded(top, o, lp - o, 1.0 - 1e-4)) bits |= uint64_t{1} << l;
+        if (!occluded(top, o, lp - o, kShadowRayEnd)) bits |= uint64_t{1} << l;
     }
     return bits;
 }

@@ -8,6 +8,10 @@
 
 namespace tigd {
 
+// A shadow ray toward a light at o + dir stops here (in units of |dir|), just
+// short of the light; the packet and the single-ray paths share it.
+constexpr float kShadowRayEnd = 1.0f - 1e-4f;
+
 // A first-hit ray from o along dir (unnormalised: t is in units of |dir|).
 inline void set_hit_lane(RTCRayHit16& rh, int i, const Vec3& o, const Vec3& dir) {
     rh.ray.org_x[i] = static_cast<float>(o.x);
@@ -35,7 +39,7 @@ inline void set_shadow_lane(RTCRay16& sr, int i, const Vec3& o, const Vec3& dir)
     sr.dir_y[i] = static_cast<float>(dir.y);
     sr.dir_z[i] = static_cast<float>(dir.z);
     sr.tnear[i] = 0.0f;
-    sr.tfar[i] = 1.0f - 1e-4f;
+    sr.tfar[i] = kShadowRayEnd;
     sr.time[i] = 0.0f;
     sr.mask[i] = 0xFFFFFFFFu;
     sr.id[i] = i;

@@ -58,7 +58,8 @@ inline SampleEval evaluate_sample(const HitRecord& r, const Settings& s, const P
 // Filter taps of a sample in both image axes.
 struct Footprint {
     FilterTaps x, y;
-    Footprint(const Filter& f, const Projection& p) { x.compute(f, p.u); y.compute(f, p.v); }
+    Footprint(const Filter& f, double u, double v) { x.compute(f, u); y.compute(f, v); }
+    Footprint(const Filter& f, const Projection& p) : Footprint(f, p.u, p.v) {}
 };
 
 // Rows [row0, row1) of an RGB image of width `width` (a whole image, or the
