@@ -108,7 +108,10 @@ PYBIND11_MODULE(_tracer, m) {
              }),
              py::arg("vertices"), py::arg("faces"))
         .def_property_readonly("num_faces", &MeshBVH::num_faces)
-        .def_property_readonly("num_edges", [](const MeshBVH& m) { return m.edges().size(); })
+        .def_property_readonly("num_edges", [](const MeshBVH& m) { return m.edges().size_edges(); },
+                               "edges of the welded mesh with one or two faces")
+        .def_property_readonly("num_welded_vertices", [](const MeshBVH& m) { return m.edges().point.size(); })
+        .def_property_readonly("num_non_manifold_edges", [](const MeshBVH& m) { return m.edges().non_manifold; })
         .def_property_readonly("is_convex", [](const MeshBVH& m) { return m.edges().convex; },
                                "closed, connected and convex: cannot occlude or shadow itself")
         .def_property_readonly("is_planar", [](const MeshBVH& m) { return m.edges().planar; },
@@ -118,9 +121,10 @@ PYBIND11_MODULE(_tracer, m) {
 
     py::class_<Settings>(m, "Settings")
         .def(py::init([](int width, int height, double fx, double fy, double cx, double cy, int filter, int spp,
-                         uint64_t seed, DArray background, DArray pivots, double light_rmin, double ray_eps,
-                         double grazing_cos, int threads, bool primary_edges, bool shadow_edges, double edge_spp,
-                         std::vector<uint8_t> primary_meshes, std::vector<uint8_t> shadow_meshes) {
+                         uint64_t seed, DArray background, DArray pivots, std::vector<double> mesh_size,
+                         double light_rmin_rel, double ray_eps_rel, double grazing_cos, int threads,
+                         bool primary_edges, bool shadow_edges, double edge_spp, std::vector<uint8_t> primary_meshes,
+                         std::vector<uint8_t> shadow_meshes, std::vector<int> intersection_pairs) {
                  Settings s;
                  s.intr = Intrinsics{width, height, fx, fy, cx, cy};
                  s.filter = Filter::make(filter);
@@ -128,8 +132,8 @@ PYBIND11_MODULE(_tracer, m) {
                  s.seed = seed;
                  std::copy_n(data_of(background, 3, "background"), 3, s.background);
                  s.pivots.assign(pivots.data(), pivots.data() + pivots.size());
-                 s.light_rmin = light_rmin;
-                 s.ray_eps = ray_eps;
+                 s.light_rmin_rel = light_rmin_rel;
+                 s.ray_eps_rel = ray_eps_rel;
                  s.grazing_cos = grazing_cos;
                  s.threads = threads;
                  s.primary_edges = primary_edges;
@@ -139,15 +143,22 @@ PYBIND11_MODULE(_tracer, m) {
                  if ((!primary_meshes.empty() && primary_meshes.size() != M) ||
                      (!shadow_meshes.empty() && shadow_meshes.size() != M))
                      throw std::invalid_argument("primary_meshes / shadow_meshes: one flag per mesh");
+                 if (mesh_size.size() != M) throw std::invalid_argument("mesh_size: one value per mesh");
+                 if (intersection_pairs.size() % 2) throw std::invalid_argument("intersection_pairs: pairs of mesh ids");
+                 for (int i : intersection_pairs)
+                     if (i < 0 || static_cast<size_t>(i) >= M) throw std::invalid_argument("intersection_pairs: bad mesh id");
+                 s.mesh_size = std::move(mesh_size);
+                 s.intersection_pairs = std::move(intersection_pairs);
                  s.primary_meshes = std::move(primary_meshes);
                  s.shadow_meshes = std::move(shadow_meshes);
                  return s;
              }),
              py::arg("width"), py::arg("height"), py::arg("fx"), py::arg("fy"), py::arg("cx"), py::arg("cy"),
              py::arg("filter"), py::arg("spp"), py::arg("seed"), py::arg("background"), py::arg("pivots"),
-             py::arg("light_rmin"), py::arg("ray_eps"), py::arg("grazing_cos"), py::arg("threads"),
-             py::arg("primary_edges") = false, py::arg("shadow_edges") = false, py::arg("edge_spp") = 4.0,
-             py::arg("primary_meshes") = std::vector<uint8_t>{}, py::arg("shadow_meshes") = std::vector<uint8_t>{})
+             py::arg("mesh_size"), py::arg("light_rmin_rel"), py::arg("ray_eps_rel"), py::arg("grazing_cos"),
+             py::arg("threads"), py::arg("primary_edges") = false, py::arg("shadow_edges") = false,
+             py::arg("edge_spp") = 4.0, py::arg("primary_meshes") = std::vector<uint8_t>{},
+             py::arg("shadow_meshes") = std::vector<uint8_t>{}, py::arg("intersection_pairs") = std::vector<int>{})
         .def_property_readonly("band", [](const Settings& s) { return s.filter.band(); });
 
     py::class_<ParamSet>(m, "ParamSet")
@@ -222,6 +233,8 @@ PYBIND11_MODULE(_tracer, m) {
         const EdgeCounts c = run_released([&](const Poll& poll) { return Integrator(meshes, s, p).edge_counts(poll); });
         py::dict d;
         d["primary_edges"] = c.primary_edges; d["primary_samples"] = c.primary_samples; d["primary_kept"] = c.primary_kept;
+        d["intersection_segments"] = c.intersection_segments; d["intersection_samples"] = c.intersection_samples;
+        d["intersection_kept"] = c.intersection_kept;
         d["shadow_edges"] = c.shadow_edges; d["shadow_samples"] = c.shadow_samples; d["shadow_kept"] = c.shadow_kept;
         return d;
     });
@@ -261,10 +274,10 @@ PYBIND11_MODULE(_tracer, m) {
                               std::vector<double>{t.dg_dn.x, t.dg_dn.y, t.dg_dn.z});
     });
     m.def("shade_image", [](const Records& r, const Settings& s, const ParamSet& p) {
-        return to_image(run_released([&](const Poll&) { return shade_image(r.recs, s, p); }), s);
+        return to_image(run_released([&](const Poll& poll) { return shade_image(r.recs, s, p, poll); }), s);
     });
     m.def("shade_tangent", [](const Records& r, const Settings& s, const ParamSet& p, const ParamSet& d) {
-        return to_image(run_released([&](const Poll&) { return shade_tangent(r.recs, s, p, d); }), s);
+        return to_image(run_released([&](const Poll& poll) { return shade_tangent(r.recs, s, p, d, poll); }), s);
     });
     m.def("shade_gradient", [=](const Records& r, const Settings& s, const ParamSet& p, DArray grad_image) {
         const double* g = check_image(grad_image, s);

@@ -1,9 +1,12 @@
 #include "boundary_terms.h"
 
 #include <algorithm>
+#include <array>
 #include <cmath>
+#include <numeric>
 
 #include "hit_record.h"
+#include "intersections.h"
 #include "point_motion.h"
 #include "sample_eval.h"
 #include "sampler.h"
@@ -11,9 +14,22 @@
 namespace tigd {
 
 namespace {
-constexpr double kOutsidePx = 1e-3;     // image offset of the ray that finds B just outside a silhouette
-constexpr double kOutsideAngle = 1e-5;  // angular offset of the light ray that passes just outside an occluder
-constexpr double kDepthTol = 1e-3;      // relative gap within which a surface does not hide an edge point
+// Image offset of the ray that finds B just outside a silhouette: kOutsidePx,
+// or more where that is less than kOutsideShadowOffsets shadow-ray offsets in
+// the world (B's shadow ray must not start inside F where the two touch).
+constexpr double kOutsidePx = 1e-3;
+constexpr double kOutsideShadowOffsets = 10.0;
+// World offset, per unit of edge length, of the light ray that passes just outside an occluder's edge.
+constexpr double kOutsideEdge = 1e-3;
+// Depth gaps below kFloatGap * (magnitude of the coordinates) + kFeatureGap * (the
+// edge's length) do not separate two surfaces: float32 tracing cannot resolve
+// the first, and the second is far below any feature of the edge sampled.
+// Both are absolute lengths: neither grows with the distance to the camera or light.
+constexpr double kFloatGap = 2e-6;
+constexpr double kFeatureGap = 1e-4;
+// The points where the two surfaces of an intersection curve are shaded lie this
+// many shadow-ray offsets off the curve (divided by the sine of their angle).
+constexpr double kSideOffsets = 20.0;
 constexpr int64_t kMaxSamples = int64_t{1} << 24;
 // Shadow samples per unit of budget (the occluder edges' projected length times
 // edge_spp): a third or less of them reach a receiver visible from the camera,
@@ -21,18 +37,19 @@ constexpr int64_t kMaxSamples = int64_t{1} << 24;
 constexpr double kShadowOversampling = 4.0;
 constexpr int64_t kBatch = int64_t{1} << 16;  // samples traced, used and dropped at a time: memory stays bounded
 constexpr int kChunk = 256;
-constexpr uint64_t kPrimaryStream = 0x9C6E8F1D2A3B4C5Dull, kShadowStream = 0x1F2E3D4C5B6A7988ull;
+constexpr uint64_t kPrimaryStream = 0x9C6E8F1D2A3B4C5Dull, kShadowStream = 0x1F2E3D4C5B6A7988ull,
+                   kIntersectionStream = 0x5A17C3E9B2D4F601ull;
 
-// An edge as a sampling candidate; `weight` is its share of the samples.
+// An edge (or intersection segment) as a sampling candidate; `weight` is its share of the samples.
 struct Candidate {
     int mesh = 0, light = -1;
-    int64_t edge = 0;
-    uint32_t inside_face = 0;  // the face on the covered side of the edge
-    Vec3 a, b;                 // rest frame (primary: clipped to z >= znear)
-    double za = 1, zb = 1;     // camera depths of a and b (primary)
+    int64_t edge = 0;          // edge of `mesh`, or the intersection segment
+    int inside = 0;            // which of the edge's faces tells the covered side (MeshEdges::opposite)
+    Vec3 a, b;                 // rest frame of `mesh` (intersections: world); primary: clipped to z >= znear
+    double za = 1, zb = 1;     // camera depths of a and b
     double ua[2] = {0, 0}, ub[2] = {0, 0};
-    double s0 = 0, s1 = 1;     // image-linear parameter range within the filter's reach (primary)
-    double weight = 0;         // primary: image length; shadow: angle subtended at the light
+    double s0 = 0, s1 = 1;     // image-linear parameter range within the filter's reach
+    double weight = 0;         // primary and intersections: image length; shadow: angle subtended at the light
 };
 
 Vec3 pivot_of(const Settings& s, int m) { return ParamSet::load_vec(&s.pivots[3 * m]); }
@@ -42,33 +59,26 @@ Vec3 to_world(const Settings& s, const ParamSet& p, int m, const Vec3& x) {
 Vec3 to_rest(const Settings& s, const ParamSet& p, int m, const Vec3& xw) {
     return mul_t(p.mesh_R(m), xw - pivot_of(s, m) - p.mesh_t(m)) + pivot_of(s, m);
 }
+double max_abs(const Vec3& v) { return std::max({std::fabs(v.x), std::fabs(v.y), std::fabs(v.z)}); }
 
-// The vertex of face f that is not on edge (v0, v1).
-Vec3 third_vertex(const MeshBVH& mesh, uint32_t f, uint32_t v0, uint32_t v1) {
-    const uint32_t* fv = mesh.face(f);
-    for (int k = 0; k < 3; ++k)
-        if (fv[k] != v0 && fv[k] != v1) return mesh.vertex(fv[k]);
-    return mesh.vertex(fv[0]);
+// See kFloatGap: the depth gap that separates two surfaces on the ray from `from` to `to`.
+double depth_gap(const Vec3& from, const Vec3& to, double feature) {
+    return kFloatGap * (max_abs(from) + max_abs(to) + length(to - from)) + kFeatureGap * feature;
 }
 
-// Calls f(edge, inside_face) for the edges of `mesh` between a face that
-// looks toward `eye` (rest frame) and one that does not, and for open
-// boundary edges: the contour generators seen from the eye.
-template <class F>
-void for_each_contour_edge(const MeshBVH& mesh, const Vec3& eye, F&& f) {
-    const MeshEdges& E = mesh.edges();
-    std::vector<unsigned char> facing(static_cast<size_t>(mesh.num_faces()));
-    for (int64_t i = 0; i < mesh.num_faces(); ++i) {
-        const double* n = &E.face_normal[3 * i];
-        const Vec3 to_eye = eye - mesh.vertex(mesh.face(static_cast<uint32_t>(i))[0]);
-        facing[i] = n[0] * to_eye.x + n[1] * to_eye.y + n[2] * to_eye.z > 0;
-    }
-    for (int64_t e = 0; e < E.size(); ++e) {
-        const int64_t f0 = E.face[2 * e], f1 = E.face[2 * e + 1];
-        if (f1 == MeshEdges::kNonManifold) continue;
-        if (f1 == MeshEdges::kNone) f(e, static_cast<uint32_t>(f0));
-        else if (facing[f0] != facing[f1]) f(e, static_cast<uint32_t>(facing[f0] ? f0 : f1));
-    }
+SkipFaces edge_faces(const MeshEdges& E, int mesh, int64_t e) {
+    SkipFaces s;
+    s.mesh[0] = s.mesh[1] = mesh;
+    s.face[0] = E.face[2 * e];
+    s.face[1] = E.face[2 * e + 1];
+    return s;
+}
+
+// Whether something other than `skip` lies between `from` and `to`, nearer than the gap.
+bool hidden(const TopLevel& top, const Vec3& from, const Vec3& to, double gap, const SkipFaces& skip) {
+    const double dist = length(to - from);
+    if (!(dist > gap)) return false;
+    return first_hit_except(top, from, to - from, 0.0, 1.0 - gap / dist, skip).hit;
 }
 
 // Liang-Barsky: the part [s0, s1] of a + s (b - a), s in [0, 1], inside [lo, hx] x [lo, hy].
@@ -88,6 +98,69 @@ bool clip_to_rect(const double a[2], const double b[2], double lo, double hx, do
         s1 = std::min(s1, t1);
     }
     return s1 > s0;
+}
+
+// Frames a candidate for sampling in the image: clips the segment (end points
+// a, b in the candidate's own frame, wa, wb in the world) to z >= znear and to
+// the band the filter reaches, and sets its image end points and weight.
+// False when nothing of it is left.
+bool frame_in_image(const Settings& s, const ParamSet& p, const Vec3& wa, const Vec3& wb, double znear,
+                    Candidate& c) {
+    const Mat3 Rc = p.camera_R();
+    const Vec3 tc = p.camera_t();
+    const Vec3 xa = mul_t(Rc, wa - tc), xb = mul_t(Rc, wb - tc);
+    if (xa.z < znear && xb.z < znear) return false;
+    const Vec3 ra = c.a, rb = c.b;  // clip the part behind the camera (every frame is affine to the world)
+    double t0 = 0, t1 = 1;
+    if (xa.z < znear) t0 = (znear - xa.z) / (xb.z - xa.z);
+    if (xb.z < znear) t1 = (znear - xa.z) / (xb.z - xa.z);
+    c.a = ra + t0 * (rb - ra);
+    c.b = ra + t1 * (rb - ra);
+    const Vec3 ca = xa + t0 * (xb - xa), cb = xa + t1 * (xb - xa);
+    c.za = ca.z;
+    c.zb = cb.z;
+    const Intrinsics& k = s.intr;
+    c.ua[0] = k.fx * ca.x / ca.z + k.cx; c.ua[1] = k.fy * ca.y / ca.z + k.cy;
+    c.ub[0] = k.fx * cb.x / cb.z + k.cx; c.ub[1] = k.fy * cb.y / cb.z + k.cy;
+    const double r = s.filter.radius, lo = 0.5 - r, hx = s.intr.width - 0.5 + r, hy = s.intr.height - 0.5 + r;
+    if (!clip_to_rect(c.ua, c.ub, lo, hx, hy, c.s0, c.s1)) return false;
+    c.weight = (c.s1 - c.s0) * std::hypot(c.ub[0] - c.ua[0], c.ub[1] - c.ua[1]);
+    return c.weight > 0 && std::isfinite(c.weight);
+}
+
+// Image point of a framed candidate at `local` in [0, 1) of its clipped range,
+// and the perspective-correct parameter of that point on the segment a-b.
+double image_point(const Candidate& c, double local, double& u, double& v) {
+    const double sp = c.s0 + local * (c.s1 - c.s0);
+    u = c.ua[0] + sp * (c.ub[0] - c.ua[0]);
+    v = c.ua[1] + sp * (c.ub[1] - c.ua[1]);
+    return (sp / c.zb) / ((1 - sp) / c.za + sp / c.zb);
+}
+
+// Coincident edges of different meshes (the same card loaded twice) are one
+// boundary: keep the first of each group. `w` holds the world end points.
+void drop_coincident(std::vector<Candidate>& cands, const std::vector<std::array<Vec3, 2>>& w) {
+    const size_t n = cands.size();
+    std::vector<size_t> order(n);
+    std::iota(order.begin(), order.end(), 0);
+    auto key = [&](size_t i) { return std::min(w[i][0].x, w[i][1].x); };
+    std::sort(order.begin(), order.end(), [&](size_t a, size_t b) { return key(a) != key(b) ? key(a) < key(b) : a < b; });
+    std::vector<char> drop(n, 0);
+    for (size_t oi = 0; oi < n; ++oi) {
+        const size_t i = order[oi];
+        const double tol = 1e-6 * length(w[i][1] - w[i][0]) + 1e-12 * (max_abs(w[i][0]) + max_abs(w[i][1]));
+        for (size_t oj = oi + 1; oj < n && key(order[oj]) - key(i) <= tol; ++oj) {
+            const size_t j = order[oj];
+            if (cands[i].mesh == cands[j].mesh || cands[i].light != cands[j].light) continue;
+            const bool same = (length(w[i][0] - w[j][0]) <= tol && length(w[i][1] - w[j][1]) <= tol) ||
+                              (length(w[i][0] - w[j][1]) <= tol && length(w[i][1] - w[j][0]) <= tol);
+            if (same) drop[std::max(i, j)] = 1;
+        }
+    }
+    size_t out = 0;
+    for (size_t i = 0; i < n; ++i)
+        if (!drop[i]) cands[out++] = cands[i];
+    cands.resize(out);
 }
 
 // Stratified positions along the concatenated candidate weights: sample k
@@ -122,9 +195,16 @@ struct Strata {
 // The sampling plan of one term: its candidate edges and their strata.
 struct EdgePlan {
     std::vector<Candidate> cands;
+    std::vector<IntersectionSegment> segments;  // intersection term: what cands[i].edge refers to
     Strata strata;
-    double weight = 0;  // primary: image arc length per sample
+    double weight = 0;  // primary and intersections: image arc length per sample
     uint64_t key = 0;
+    void stratify(std::vector<Candidate>&& c, double samples, uint64_t stream_key) {
+        strata = Strata(c, samples);
+        cands = std::move(c);
+        weight = strata.count > 0 ? strata.total / static_cast<double>(strata.count) : 0.0;
+        key = stream_key;
+    }
 };
 
 namespace {
@@ -149,26 +229,13 @@ std::vector<T> sample_in_parallel(int64_t k0, int64_t k1, int threads, const Pol
 }
 
 // Samples [0, n) traced in batches of kBatch (in parallel), each batch handed
-// to consume in sample order and dropped.
+// to consume in sample order and dropped; Ctrl-C is honoured between batches.
 template <class T, class Make, class Consume>
 void stream_samples(int64_t n, int threads, const Poll& poll, Make&& make, Consume&& consume) {
-    for (int64_t k0 = 0; k0 < n; k0 += kBatch)
+    for (int64_t k0 = 0; k0 < n; k0 += kBatch) {
         for (const T& q : sample_in_parallel<T>(k0, std::min(n, k0 + kBatch), threads, poll, make)) consume(q);
-}
-
-// First hit along o + t dir beyond tnear that is not one of the faces of the
-// edge being sampled (rounding can put the ray on them at grazing angles).
-SingleHit hit_beyond_edge(const TopLevel& top, const Vec3& o, const Vec3& dir, double tnear, int mesh,
-                          int64_t f0, int64_t f1) {
-    SingleHit h;
-    for (int tries = 0; tries < 4; ++tries) {
-        h = first_hit(top, o, dir, tnear);
-        const bool own = h.hit && static_cast<int>(h.mesh) == mesh &&
-                         (static_cast<int64_t>(h.face) == f0 || static_cast<int64_t>(h.face) == f1);
-        if (!own) return h;
-        tnear = h.t * (1.0 + 1e-6) + 1e-30;
+        poll.check();
     }
-    return SingleHit{};
 }
 
 // G_c = sum_j grad_image[j, c] W_j(u, v)
@@ -179,6 +246,23 @@ void gather(const Settings& s, const Footprint& fp, const double* grad_image, do
         const double* g = grad_image + 3 * (static_cast<size_t>(row) * W + col);
         for (int c = 0; c < 3; ++c) G[c] += g[c] * w;
     });
+}
+
+// A hit record for a point x (world) on face f of mesh m, its normal facing `eye`, with its light visibility.
+bool surface_record(const TopLevel& top, const Settings& s, const ParamSet& p, int m, uint32_t f, const Vec3& x,
+                    const Vec3& eye, HitRecord& rec) {
+    Vec3 xr, n;
+    top.mesh(m).surface(f, 1.0 / 3, 1.0 / 3, xr, n);
+    const double len = length(n);
+    if (!(len > 0)) return false;
+    n = (1.0 / len) * n;
+    Vec3 nw = mul(p.mesh_R(m), n);
+    if (dot(nw, eye - x) < 0) { n = -n; nw = -nw; }
+    rec.x_rest = to_rest(s, p, m, x);
+    rec.n_rest = n;
+    rec.mesh = m;
+    rec.visible = light_visibility(top, s, p, m, x, nw);
+    return true;
 }
 
 // The geometry of a shadow-edge sample at the current pose (see the header).
@@ -217,65 +301,78 @@ ShadowGeometry shadow_geometry(const ShadowEdgeSample& q, const Settings& s, con
     const double cr = dot(g.du_w, m3) * g.t_img[1] - dot(g.dv_w, m3) * g.t_img[0];
     if (!(std::fabs(cr) > 0)) return g;
     g.sign = cr > 0 ? 1.0 : -1.0;
-    const double lt = point_light_term(g.rec.xw, g.rec.nw, pl, s.light_rmin).g;
     const int R = q.receiver.mesh;
+    const double lt = point_light_term(g.rec.xw, g.rec.nw, pl, s.light_rmin(R)).g;
     for (int c = 0; c < 3; ++c) g.dL[c] = p.albedo[3 * R + c] * kInvPi * p.light_I[3 * q.light + c] * lt;
     g.ok = lt > 0;
+    return g;
+}
+
+// The geometry of an intersection sample at the current pose: the curve's
+// image velocity along nu is kappa_A (n_A . v_A) + kappa_B (n_B . v_B), with
+// v the camera-frame velocities of the two surfaces' points and n their normals.
+struct IntersectionGeometry {
+    bool ok = false;
+    SampleEval e[2];
+    Vec3 phi;               // nu^T d pi / d x_cam: image motion along nu per camera-frame motion
+    double kappa[2] = {0, 0};
+};
+
+IntersectionGeometry intersection_geometry(const IntersectionSample& q, const Settings& s, const ParamSet& p) {
+    IntersectionGeometry g;
+    for (int k = 0; k < 2; ++k) {
+        g.e[k] = evaluate_sample(q.side[k], s, p, true);
+        if (!g.e[k].valid) return g;
+    }
+    const Projection& pr = g.e[0].proj;
+    g.phi = Vec3{q.nu[0] * pr.du[0] + q.nu[1] * pr.dv[0], q.nu[0] * pr.du[1] + q.nu[1] * pr.dv[1],
+                 q.nu[0] * pr.du[2] + q.nu[1] * pr.dv[2]};
+    const Vec3 &na = g.e[0].nc, &nb = g.e[1].nc;
+    const double c = dot(na, nb), det = 1 - c * c;
+    if (!(det > 1e-12)) return g;  // the surfaces touch tangentially: no curve to speak of
+    const double pa = dot(g.phi, na), pb = dot(g.phi, nb);
+    g.kappa[0] = (pa - c * pb) / det;
+    g.kappa[1] = (pb - c * pa) / det;
+    g.ok = true;
     return g;
 }
 }  // namespace
 
 BoundaryTerms::BoundaryTerms(const TopLevel& top, const Settings& s, const ParamSet& p, const Poll& poll)
-    : top_(top), s_(s), p_(p), poll_(poll), primary_(new EdgePlan), shadow_(new EdgePlan) {
+    : top_(top), s_(s), p_(p), poll_(poll), primary_(new EdgePlan), intersection_(new EdgePlan), shadow_(new EdgePlan) {
     if (s.edge_spp <= 0) return;
     if (s.primary_edges) plan_primary();
+    if (!s.intersection_pairs.empty()) plan_intersections();
     if (s.shadow_edges && p.num_lights > 0) plan_shadows();
 }
 
 BoundaryTerms::~BoundaryTerms() = default;
 
 void BoundaryTerms::plan_primary() {
-    const TopLevel& top = top_;
-    const Mat3 Rc = p_.camera_R();
     const Vec3 tc = p_.camera_t();
-    const double znear = s_.ray_eps;
-    const double r = s_.filter.radius, lo = 0.5 - r;
-    const double hx = s_.intr.width - 0.5 + r, hy = s_.intr.height - 0.5 + r;
     std::vector<Candidate> cands;
-    for (int m = 0; m < top.num_meshes(); ++m) {
+    std::vector<std::array<Vec3, 2>> ends;
+    for (int m = 0; m < top_.num_meshes(); ++m) {
         if (!Settings::selected(s_.primary_meshes, m)) continue;
-        const MeshBVH& mesh = top.mesh(m);
-        const MeshEdges& E = mesh.edges();
-        for_each_contour_edge(mesh, to_rest(s_, p_, m, tc), [&](int64_t e, uint32_t inside) {
+        const MeshEdges& E = top_.mesh(m).edges();
+        const Vec3 eye = to_rest(s_, p_, m, tc);
+        for (int64_t e = 0; e < E.size_edges(); ++e) {
             Candidate c;
+            if (!is_contour_from_point(E, e, eye, c.inside)) continue;
             c.mesh = m;
             c.edge = e;
-            c.inside_face = inside;
-            c.a = mesh.vertex(E.vertex[2 * e]);
-            c.b = mesh.vertex(E.vertex[2 * e + 1]);
-            const Vec3 xa = mul_t(Rc, to_world(s_, p_, m, c.a) - tc), xb = mul_t(Rc, to_world(s_, p_, m, c.b) - tc);
-            if (xa.z < znear && xb.z < znear) return;
-            const Vec3 ra = c.a, rb = c.b;  // clip the part behind the camera (the map to the rest frame is affine)
-            if (xa.z < znear) c.a = ra + ((znear - xa.z) / (xb.z - xa.z)) * (rb - ra);
-            if (xb.z < znear) c.b = ra + ((znear - xa.z) / (xb.z - xa.z)) * (rb - ra);
-            const Vec3 ca = mul_t(Rc, to_world(s_, p_, m, c.a) - tc), cb = mul_t(Rc, to_world(s_, p_, m, c.b) - tc);
-            c.za = ca.z;
-            c.zb = cb.z;
-            const Intrinsics& k = s_.intr;
-            c.ua[0] = k.fx * ca.x / ca.z + k.cx; c.ua[1] = k.fy * ca.y / ca.z + k.cy;
-            c.ub[0] = k.fx * cb.x / cb.z + k.cx; c.ub[1] = k.fy * cb.y / cb.z + k.cy;
-            if (!clip_to_rect(c.ua, c.ub, lo, hx, hy, c.s0, c.s1)) return;
-            c.weight = (c.s1 - c.s0) * std::hypot(c.ub[0] - c.ua[0], c.ub[1] - c.ua[1]);
-            if (c.weight > 0 && std::isfinite(c.weight)) cands.push_back(c);
-        });
+            c.a = E.end(e, 0);
+            c.b = E.end(e, 1);
+            const Vec3 wa = to_world(s_, p_, m, c.a), wb = to_world(s_, p_, m, c.b);
+            if (!frame_in_image(s_, p_, wa, wb, s_.ray_eps(m), c)) continue;
+            cands.push_back(c);
+            ends.push_back({wa, wb});
+        }
     }
+    drop_coincident(cands, ends);
     double length = 0;
     for (const Candidate& c : cands) length += c.weight;
-    primary_->strata = Strata(cands, s_.edge_spp * length);
-    primary_->cands = std::move(cands);
-    const int64_t n = primary_->strata.count;
-    primary_->weight = n > 0 ? primary_->strata.total / static_cast<double>(n) : 0.0;
-    primary_->key = mix64(s_.seed ^ kPrimaryStream);
+    primary_->stratify(std::move(cands), s_.edge_spp * length, mix64(s_.seed ^ kPrimaryStream));
 }
 
 bool BoundaryTerms::make_primary(int64_t k, PrimaryEdgeSample& out) const {
@@ -284,19 +381,14 @@ bool BoundaryTerms::make_primary(int64_t k, PrimaryEdgeSample& out) const {
     const Vec3 tc = p_.camera_t();
     double local;
     const Candidate& c = primary_->cands[primary_->strata.locate(k, primary_->key, local)];
-    const MeshBVH& mesh = top.mesh(c.mesh);
-    const MeshEdges& E = mesh.edges();
-    const double sp = c.s0 + local * (c.s1 - c.s0);
-    out.u = c.ua[0] + sp * (c.ub[0] - c.ua[0]);
-    out.v = c.ua[1] + sp * (c.ub[1] - c.ua[1]);
-    const double lam = (sp / c.zb) / ((1 - sp) / c.za + sp / c.zb);  // perspective-correct point on the edge
+    const MeshEdges& E = top.mesh(c.mesh).edges();
+    const double lam = image_point(c, local, out.u, out.v);
     const Vec3 x = c.a + lam * (c.b - c.a);
     const Vec3 xw = to_world(s_, p_, c.mesh, x), xc = mul_t(Rc, xw - tc);
     const Projection pr = project(s_.intr, xc, Vec3{}, s_.grazing_cos);
     if (!pr.valid) return false;
-    // outward normal: away from the image direction toward the inside face's third vertex
-    const Vec3 x3c = mul_t(Rc, to_world(s_, p_, c.mesh, third_vertex(mesh, c.inside_face, E.vertex[2 * c.edge],
-                                                                       E.vertex[2 * c.edge + 1])) - tc) - xc;
+    // outward normal: away from the image direction toward the covered side (the opposite vertex)
+    const Vec3 x3c = mul_t(Rc, to_world(s_, p_, c.mesh, E.opposite_point(c.edge, c.inside)) - tc) - xc;
     const double mi[2] = {pr.du[0] * x3c.x + pr.du[2] * x3c.z, pr.dv[1] * x3c.y + pr.dv[2] * x3c.z};
     const double tx = c.ub[0] - c.ua[0], ty = c.ub[1] - c.ua[1], tl = std::hypot(tx, ty);
     const double side = (ty * mi[0] - tx * mi[1]) / tl;
@@ -304,14 +396,17 @@ bool BoundaryTerms::make_primary(int64_t k, PrimaryEdgeSample& out) const {
     const double sgn = side > 0 ? -1.0 : 1.0;
     out.nu[0] = sgn * ty / tl;
     out.nu[1] = -sgn * tx / tl;
-    if (occluded(top, tc, xw - tc, 1.0 - kDepthTol)) return false;  // the edge point is hidden
-    const Vec3 dir = mul(Rc, camera_ray_dir(s_.intr, out.u + kOutsidePx * out.nu[0], out.v + kOutsidePx * out.nu[1]));
-    const SingleHit h = hit_beyond_edge(top, tc, dir, xc.z * (1 + kDepthTol), c.mesh, E.face[2 * c.edge],
-                                        E.face[2 * c.edge + 1]);
+    const SkipFaces own = edge_faces(E, c.mesh, c.edge);
+    const double gap = depth_gap(tc, xw, length(E.end(c.edge, 1) - E.end(c.edge, 0)));
+    if (hidden(top, tc, xw, gap, own)) return false;  // the edge point is hidden
+    const double world_per_px = xc.z / std::min(s_.intr.fx, s_.intr.fy);
+    const double outside = std::max(kOutsidePx, kOutsideShadowOffsets * s_.shadow_offset(xw) / world_per_px);
+    const Vec3 dir = mul(Rc, camera_ray_dir(s_.intr, out.u + outside * out.nu[0], out.v + outside * out.nu[1]));
+    const SingleHit h = first_hit_except(top, tc, dir, xc.z + gap, INFINITY, own);
     if (!h.hit) return false;  // background behind: L_B - b = 0
     Vec3 xwB, nwB;
     if (!make_hit_record(top, s_, p_, h.mesh, h.face, h.b1, h.b2, dir, out.back, xwB, nwB)) return false;
-    out.back.visible = light_visibility(top, s_, p_, xwB, nwB);
+    out.back.visible = light_visibility(top, s_, p_, out.back.mesh, xwB, nwB);
     const SampleEval eB = evaluate_sample(out.back, s_, p_, true);
     if (!eB.valid) return false;
     bool contributes = false;
@@ -324,42 +419,120 @@ bool BoundaryTerms::make_primary(int64_t k, PrimaryEdgeSample& out) const {
     return true;
 }
 
+void BoundaryTerms::plan_intersections() {
+    std::vector<IntersectionSegment> segs = intersection_segments(top_, s_, p_, s_.intersection_pairs);
+    std::vector<Candidate> cands;
+    for (size_t i = 0; i < segs.size(); ++i) {
+        Candidate c;
+        c.mesh = segs[i].mesh[0];
+        c.edge = static_cast<int64_t>(i);
+        c.a = segs[i].a;
+        c.b = segs[i].b;
+        const double znear = std::min(s_.ray_eps(segs[i].mesh[0]), s_.ray_eps(segs[i].mesh[1]));
+        if (frame_in_image(s_, p_, segs[i].a, segs[i].b, znear, c)) cands.push_back(c);
+    }
+    double length = 0;
+    for (const Candidate& c : cands) length += c.weight;
+    intersection_->segments = std::move(segs);
+    intersection_->stratify(std::move(cands), s_.edge_spp * length, mix64(s_.seed ^ kIntersectionStream));
+}
+
+bool BoundaryTerms::make_intersection(int64_t k, IntersectionSample& out) const {
+    const Mat3 Rc = p_.camera_R();
+    const Vec3 tc = p_.camera_t();
+    double local;
+    const Candidate& c = intersection_->cands[intersection_->strata.locate(k, intersection_->key, local)];
+    const IntersectionSegment& seg = intersection_->segments[c.edge];
+    const double lam = image_point(c, local, out.u, out.v);
+    const Vec3 q = c.a + lam * (c.b - c.a);
+    SkipFaces both;
+    Vec3 nc[2];  // unit face normals, camera frame
+    for (int i = 0; i < 2; ++i) {
+        both.mesh[i] = seg.mesh[i];
+        both.face[i] = seg.face[i];
+        Vec3 x, n;
+        top_.mesh(seg.mesh[i]).surface(seg.face[i], 0, 0, x, n);
+        const double len = length(n);
+        if (!(len > 0)) return false;
+        nc[i] = mul_t(Rc, mul(p_.mesh_R(seg.mesh[i]), (1.0 / len) * n));
+    }
+    const double feature = length(seg.b - seg.a);
+    if (hidden(top_, tc, q, depth_gap(tc, q, feature), both)) return false;
+    // which surface is in front on either side of the curve, from their planes
+    const Vec3 qc = mul_t(Rc, q - tc);
+    const double tx = c.ub[0] - c.ua[0], ty = c.ub[1] - c.ua[1], tl = std::hypot(tx, ty);
+    if (!(tl > 0)) return false;
+    const double nu0[2] = {-ty / tl, tx / tl};
+    auto depth_on = [&](int i, double sgn, double off) {  // ray parameter to surface i through u + sgn off nu0
+        const Vec3 r = camera_ray_dir(s_.intr, out.u + sgn * off * nu0[0], out.v + sgn * off * nu0[1]);
+        return dot(nc[i], qc) / dot(nc[i], r);
+    };
+    const bool a_plus = depth_on(0, 1, kOutsidePx) < depth_on(1, 1, kOutsidePx);
+    const bool a_minus = depth_on(0, -1, kOutsidePx) < depth_on(1, -1, kOutsidePx);
+    if (a_plus == a_minus) return false;  // edge-on or degenerate: no side is clearly in front
+    const double sgn = a_plus ? -1.0 : 1.0;  // nu points out of A's side
+    out.nu[0] = sgn * nu0[0];
+    out.nu[1] = sgn * nu0[1];
+    bool contributes = false;
+    // Each surface's value just on its visible side of the curve: a point in
+    // its plane, off the curve toward the camera's side of the other plane, far
+    // enough that its shadow ray (offset along its normal) starts outside the other mesh.
+    const Vec3 nw[2] = {mul(Rc, nc[0]), mul(Rc, nc[1])};
+    const Vec3 tangent = cross(nw[0], nw[1]);
+    const double sin_angle = length(tangent);
+    if (!(sin_angle > 1e-6)) return false;
+    const double eps = s_.shadow_offset(q);
+    const double off = std::min(kSideOffsets * eps / std::max(sin_angle, 0.1), 0.25 * feature);
+    for (int i = 0; i < 2; ++i) {
+        const Vec3& other = nw[1 - i];
+        Vec3 m = cross(tangent, nw[i]);  // in plane i, across the curve
+        if (dot(m, other) * dot(other, tc - q) < 0) m = -m;
+        const Vec3 x = q + (off / length(m)) * m;
+        if (!surface_record(top_, s_, p_, seg.mesh[i], seg.face[i], x, tc, out.side[i])) return false;
+        const SampleEval e = evaluate_sample(out.side[i], s_, p_, true);
+        if (!e.valid) return false;
+        for (int ch = 0; ch < 3; ++ch) contributes |= e.L[ch] != s_.background[ch];
+    }
+    out.weight = intersection_->weight;
+    return contributes;
+}
+
 void BoundaryTerms::plan_shadows() {
     const TopLevel& top = top_;
     const Vec3 tc = p_.camera_t();
     std::vector<Candidate> cands;
+    std::vector<std::array<Vec3, 2>> ends;
     double budget = 0;  // rough image length of the shadow edges: the occluder's edges seen from the camera
     for (int l = 0; l < p_.num_lights; ++l) {
         const Vec3 pl = p_.light_p(l);
         for (int m = 0; m < top.num_meshes(); ++m) {
             if (!Settings::selected(s_.shadow_meshes, m)) continue;
-            const MeshBVH& mesh = top.mesh(m);
-            const MeshEdges& E = mesh.edges();
+            const MeshEdges& E = top.mesh(m).edges();
             const Vec3 eye = to_rest(s_, p_, m, pl);
-            for_each_contour_edge(mesh, eye, [&](int64_t e, uint32_t inside) {
+            for (int64_t e = 0; e < E.size_edges(); ++e) {
                 Candidate c;
+                if (!is_contour_from_point(E, e, eye, c.inside)) continue;
                 c.mesh = m;
                 c.light = l;
                 c.edge = e;
-                c.inside_face = inside;
-                c.a = mesh.vertex(E.vertex[2 * e]);
-                c.b = mesh.vertex(E.vertex[2 * e + 1]);
+                c.a = E.end(e, 0);
+                c.b = E.end(e, 1);
                 const Vec3 mid = 0.5 * (c.a + c.b), to_mid = mid - eye, ab = c.b - c.a;
                 const double dist = length(to_mid);
-                if (!(dist > 0)) return;
+                if (!(dist > 0)) continue;
                 const Vec3 perp = ab - (dot(ab, to_mid) / (dist * dist)) * to_mid;
                 const double lp = length(perp);
                 c.weight = lp / dist;
-                if (!(c.weight > 0) || !std::isfinite(c.weight)) return;
-                const double cam_dist = std::max(length(to_world(s_, p_, m, mid) - tc), s_.ray_eps);
+                if (!(c.weight > 0) || !std::isfinite(c.weight)) continue;
+                const double cam_dist = std::max(length(to_world(s_, p_, m, mid) - tc), s_.ray_eps(m));
                 budget += lp * s_.intr.fx / cam_dist;
                 cands.push_back(c);
-            });
+                ends.push_back({to_world(s_, p_, m, c.a), to_world(s_, p_, m, c.b)});
+            }
         }
     }
-    shadow_->strata = Strata(cands, kShadowOversampling * s_.edge_spp * budget);
-    shadow_->cands = std::move(cands);
-    shadow_->key = mix64(s_.seed ^ kShadowStream);
+    drop_coincident(cands, ends);
+    shadow_->stratify(std::move(cands), kShadowOversampling * s_.edge_spp * budget, mix64(s_.seed ^ kShadowStream));
 }
 
 bool BoundaryTerms::make_shadow(int64_t k, ShadowEdgeSample& out) const {
@@ -369,38 +542,56 @@ bool BoundaryTerms::make_shadow(int64_t k, ShadowEdgeSample& out) const {
     const int64_t n = strata.count;
     double lam;
     const Candidate& c = shadow_->cands[strata.locate(k, shadow_->key, lam)];
-    const MeshBVH& mesh = top.mesh(c.mesh);
-    const MeshEdges& E = mesh.edges();
+    const MeshEdges& E = top.mesh(c.mesh).edges();
     const Vec3 pl = p_.light_p(c.light);
     out.light = c.light;
     out.occluder = c.mesh;
     out.e_rest = c.a + lam * (c.b - c.a);
     out.edge_rest = c.b - c.a;
-    out.inward_rest = third_vertex(mesh, c.inside_face, E.vertex[2 * c.edge], E.vertex[2 * c.edge + 1]) - out.e_rest;
+    out.inward_rest = E.opposite_point(c.edge, c.inside) - out.e_rest;
     out.weight = strata.total / (static_cast<double>(n) * c.weight);
+    const SkipFaces own = edge_faces(E, c.mesh, c.edge);
+    const double feature = length(out.edge_rest);
     const Vec3 ew = to_world(s_, p_, c.mesh, out.e_rest);
-    if (occluded(top, pl, ew - pl, 1.0 - kDepthTol)) return false;  // the edge is itself in shadow
+    if (hidden(top, pl, ew, depth_gap(pl, ew, feature), own)) return false;  // the edge is itself in shadow
     const Vec3 to_e = ew - pl;
     const double dist = length(to_e);
-    const Vec3 dh = (1.0 / dist) * to_e, inw = mul(p_.mesh_R(c.mesh), out.inward_rest);
-    const Vec3 mperp = inw - dot(inw, dh) * dh;
-    const double ml = length(mperp);
-    if (!(ml > 0)) return false;
-    const Vec3 dir = to_e - (kOutsideAngle * dist / ml) * mperp;  // just outside the occluder, seen from the light
-    const SingleHit h = hit_beyond_edge(top, pl, dir, 1 + kDepthTol, c.mesh, E.face[2 * c.edge], E.face[2 * c.edge + 1]);
+    // Pass just outside the occluder: offset normal to the plane of the light
+    // and the edge (the shadow boundary's plane), away from the covered side.
+    const Mat3 Ro = p_.mesh_R(c.mesh);
+    Vec3 side = cross((1.0 / dist) * to_e, mul(Ro, out.edge_rest));
+    const double sl = length(side);
+    if (!(sl > 0)) return false;
+    side = (1.0 / sl) * side;
+    const double inward = dot(side, mul(Ro, out.inward_rest));
+    if (inward == 0) return false;
+    const double offset = kOutsideEdge * feature + kFloatGap * (max_abs(ew) + dist);
+    const Vec3 dir = to_e - ((inward > 0 ? 1.0 : -1.0) * offset) * side;
+    const SingleHit h = first_hit_except(top, pl, dir, 1 + depth_gap(pl, ew, feature) / dist, INFINITY, own);
     if (!h.hit) return false;
     const Vec3 y_approx = pl + h.t * dir;
     Vec3 xw, nw;
     if (!make_hit_record(top, s_, p_, h.mesh, h.face, h.b1, h.b2, y_approx - tc, out.receiver, xw, nw))
         return false;
-    if (!(point_light_term(xw, nw, pl, s_.light_rmin).g > 0)) return false;  // light and camera on opposite sides
+    if (!(point_light_term(xw, nw, pl, s_.light_rmin(out.receiver.mesh)).g > 0))
+        return false;  // light and camera on opposite sides of the receiver
     const ShadowGeometry g = shadow_geometry(out, s_, p_);
     if (!g.ok) return false;
     const Projection& pr = g.rec.proj;
     const double r = s_.filter.radius;  // beyond the filter's reach of the image: no pixel sees it
     if (!(pr.u > 0.5 - r && pr.u < s_.intr.width - 0.5 + r && pr.v > 0.5 - r && pr.v < s_.intr.height - 0.5 + r))
         return false;
-    return !occluded(top, tc, xw - tc, 1.0 - kDepthTol);  // the receiver point must be visible from the camera
+    SkipFaces receiver;
+    receiver.mesh[0] = static_cast<int>(h.mesh);
+    receiver.face[0] = h.face;
+    if (hidden(top, tc, xw, depth_gap(tc, xw, feature), receiver)) return false;  // the lit side must be visible
+    // and so must the shadowed side: a shadow hidden behind its own occluder (a
+    // light beside the camera) is no boundary in the image, the occlusion term covers it
+    const Vec3 dir_in = to_e + ((inward > 0 ? 1.0 : -1.0) * offset) * side;
+    const double t_in = dot(nw, xw - pl) / dot(nw, dir_in);
+    if (!(t_in > 0) || !std::isfinite(t_in)) return false;
+    const Vec3 y_in = pl + t_in * dir_in;
+    return !hidden(top, tc, y_in, depth_gap(tc, y_in, feature), receiver);
 }
 
 template <class Consume>
@@ -408,6 +599,13 @@ void BoundaryTerms::for_each_primary(Consume&& consume) const {
     stream_samples<PrimaryEdgeSample>(
         primary_->strata.count, s_.threads, poll_, [&](int64_t k, PrimaryEdgeSample& out) { return make_primary(k, out); },
         consume);
+}
+
+template <class Consume>
+void BoundaryTerms::for_each_intersection(Consume&& consume) const {
+    stream_samples<IntersectionSample>(
+        intersection_->strata.count, s_.threads, poll_,
+        [&](int64_t k, IntersectionSample& out) { return make_intersection(k, out); }, consume);
 }
 
 template <class Consume>
@@ -421,9 +619,12 @@ EdgeCounts BoundaryTerms::counts() const {
     EdgeCounts c;
     c.primary_edges = static_cast<int64_t>(primary_->cands.size());
     c.primary_samples = primary_->strata.count;
+    c.intersection_segments = static_cast<int64_t>(intersection_->segments.size());
+    c.intersection_samples = intersection_->strata.count;
     c.shadow_edges = static_cast<int64_t>(shadow_->cands.size());
     c.shadow_samples = shadow_->strata.count;
     for_each_primary([&](const PrimaryEdgeSample&) { ++c.primary_kept; });
+    for_each_intersection([&](const IntersectionSample&) { ++c.intersection_kept; });
     for_each_shadow([&](const ShadowEdgeSample&) { ++c.shadow_kept; });
     return c;
 }
@@ -444,6 +645,20 @@ void BoundaryTerms::add_gradient(const double* grad_image, ParamSet& out) const 
         const Vec3 dB{-fu * pb.du[0], -fv * pb.dv[1], -(fu * pb.du[2] + fv * pb.dv[2])};
         add_point_gradient(p_, q.front.mesh, eF.y, eF.xw, Vec3{}, dF, out);
         add_point_gradient(p_, q.back.mesh, eB.y, eB.xw, Vec3{}, dB, out);
+    });
+    for_each_intersection([&](const IntersectionSample& q) {
+        const IntersectionGeometry g = intersection_geometry(q, s_, p_);
+        if (!g.ok) return;
+        double G[3];
+        gather(s_, Footprint(s_.filter, q.u, q.v), grad_image, G);
+        double S[2] = {0, 0};  // sum_c w G_c (L_c - b_c) on each side
+        for (int i = 0; i < 2; ++i)
+            for (int c = 0; c < 3; ++c) S[i] += q.weight * G[c] * (g.e[i].L[c] - s_.background[c]);
+        // integrand (S_A - S_B) (kappa_A n_A.v_A + kappa_B n_B.v_B) - S_A phi.v_A + S_B phi.v_B
+        const Vec3 fA = ((S[0] - S[1]) * g.kappa[0]) * g.e[0].nc + (-S[0]) * g.phi;
+        const Vec3 fB = ((S[0] - S[1]) * g.kappa[1]) * g.e[1].nc + S[1] * g.phi;
+        add_point_gradient(p_, q.side[0].mesh, g.e[0].y, g.e[0].xw, Vec3{}, fA, out);
+        add_point_gradient(p_, q.side[1].mesh, g.e[1].y, g.e[1].xw, Vec3{}, fB, out);
     });
     for_each_shadow([&](const ShadowEdgeSample& q) {
         const ShadowGeometry g = shadow_geometry(q, s_, p_);
@@ -474,6 +689,21 @@ void BoundaryTerms::add_tangent(const ParamSet& d, double* image) const {
         const double vn = q.nu[0] * du + q.nu[1] * dv;
         double value[3];
         for (int c = 0; c < 3; ++c) value[c] = -q.weight * (eB.L[c] - s_.background[c]) * vn;
+        splat_rgb(Footprint(s_.filter, q.u, q.v), value, view);
+    });
+    for_each_intersection([&](const IntersectionSample& q) {
+        const IntersectionGeometry g = intersection_geometry(q, s_, p_);
+        if (!g.ok) return;
+        Vec3 v[2];
+        for (int i = 0; i < 2; ++i)
+            v[i] = point_motion(p_, d, q.side[i].mesh, g.e[i].y, Vec3{}, g.e[i].xw, Vec3{}).dxc;
+        const double curve = g.kappa[0] * dot(g.e[0].nc, v[0]) + g.kappa[1] * dot(g.e[1].nc, v[1]);
+        const double pa = dot(g.phi, v[0]), pb = dot(g.phi, v[1]);
+        double value[3];
+        for (int c = 0; c < 3; ++c) {
+            const double dA = g.e[0].L[c] - s_.background[c], dB = g.e[1].L[c] - s_.background[c];
+            value[c] = q.weight * ((dA - dB) * curve - dA * pa + dB * pb);
+        }
         splat_rgb(Footprint(s_.filter, q.u, q.v), value, view);
     });
     for_each_shadow([&](const ShadowEdgeSample& q) {

@@ -1,12 +1,16 @@
 // The boundary terms of METHOD.md section 4: what the interior term misses
-// where a moving silhouette hides a surface, or a moving shadow edge falls
-// on one. Both are integrals along image curves, estimated by sampling
-// points on mesh edges; they enter the backward and the jvp only (the image
-// itself is unchanged).
+// where a moving silhouette hides a surface, where two meshes pass through
+// each other, or where a moving shadow edge falls on a surface. All are
+// integrals along image curves, estimated by sampling points on mesh edges
+// (or on the meshes' intersection curves); they enter the backward and the
+// jvp only (the image itself is unchanged).
 //
 // Occlusion (front surface F hides B behind its silhouette, nu = outward
 // image normal of F's silhouette, v = image velocity):
 //     dI_j += -int W_j (L_B - b) ((v_F - v_B) . nu) ds
+// Intersection curve of A and B (nu_A: outward normal of A's visible region,
+// v_G: image velocity of the curve itself):
+//     dI_j += int W_j [(L_A - b) (v_G - v_A) - (L_B - b) (v_G - v_B)] . nu_A ds
 // Shadow of light l (occluder edge point e, receiver point y on the lit
 // side; y moves with the shadow ray through e, y_R with the receiver):
 //     dI_j += int W_j dL_l ((v_shadow - v_R) . nu_lit) ds,  dL_l = rho/pi I_l g_l(y)
@@ -27,6 +31,13 @@ struct PrimaryEdgeSample {
     HitRecord front, back;    // the edge point (on F) and the surface just behind it
 };
 
+struct IntersectionSample {
+    double u = 0, v = 0;    // image point on the intersection curve
+    double nu[2] = {0, 0};  // image normal pointing out of A's visible region, into B's
+    double weight = 0;      // image arc length per sample
+    HitRecord side[2];      // the points of A and of B next to the curve, on their visible sides
+};
+
 struct ShadowEdgeSample {
     int light = 0, occluder = 0;
     Vec3 e_rest;       // occluder edge point (rest frame)
@@ -38,15 +49,17 @@ struct ShadowEdgeSample {
 
 struct EdgeCounts {
     int64_t primary_edges = 0, primary_samples = 0, primary_kept = 0;
+    int64_t intersection_segments = 0, intersection_samples = 0, intersection_kept = 0;
     int64_t shadow_edges = 0, shadow_samples = 0, shadow_kept = 0;
 };
 
 struct EdgePlan;
 
-// The terms `s` asks for (s.primary_edges, s.shadow_edges) at the pose p.
-// Construction finds the contour edges and how many samples each term
-// gets; the samples are traced in batches by each use and dropped, so
-// memory does not grow with edge_spp. All arguments must outlive this.
+// The terms `s` asks for (s.primary_edges, s.intersection_pairs,
+// s.shadow_edges) at the pose p. Construction finds the contour edges and
+// intersection segments and how many samples each term gets; the samples
+// are traced in batches by each use and dropped, so memory does not grow
+// with edge_spp. All arguments must outlive this.
 class BoundaryTerms {
   public:
     BoundaryTerms(const TopLevel& top, const Settings& s, const ParamSet& p, const Poll& poll);
@@ -59,18 +72,22 @@ class BoundaryTerms {
 
   private:
     void plan_primary();
+    void plan_intersections();
     void plan_shadows();
     bool make_primary(int64_t k, PrimaryEdgeSample& out) const;  // false: sample k contributes nothing
+    bool make_intersection(int64_t k, IntersectionSample& out) const;
     bool make_shadow(int64_t k, ShadowEdgeSample& out) const;
     template <class Consume>
     void for_each_primary(Consume&& consume) const;
+    template <class Consume>
+    void for_each_intersection(Consume&& consume) const;
     template <class Consume>
     void for_each_shadow(Consume&& consume) const;
     const TopLevel& top_;
     const Settings& s_;
     const ParamSet& p_;
     const Poll& poll_;
-    std::unique_ptr<EdgePlan> primary_, shadow_;
+    std::unique_ptr<EdgePlan> primary_, intersection_, shadow_;
 };
 
 }  // namespace tigd

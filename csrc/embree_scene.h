@@ -50,6 +50,7 @@ class MeshBVH {
     void surface(uint32_t f, double b1, double b2, Vec3& point, Vec3& normal) const;
     Vec3 vertex(uint32_t i) const { return {vertices_[3 * i], vertices_[3 * i + 1], vertices_[3 * i + 2]}; }
     const uint32_t* face(uint32_t f) const { return &faces_[3 * f]; }
+    const std::vector<double>& vertices() const { return vertices_; }
     // Edges and their faces; built on first use (only the boundary terms need them).
     const MeshEdges& edges() const;
     const std::shared_ptr<Device>& device() const { return device_; }

@@ -66,8 +66,10 @@ struct FilterTaps {
 
     void compute(const Filter& f, double u) {
         // pixel p has centre p + 0.5 and is reached when |p + 0.5 - u| < radius
-        first = static_cast<int>(std::floor(u - 0.5 - f.radius)) + 1;
         count = 0;
+        first = 0;
+        if (!(std::fabs(u) < 1e9)) return;  // far outside any image (a point near the camera plane): no taps
+        first = static_cast<int>(std::floor(u - 0.5 - f.radius)) + 1;
         if (f.kind == FilterKind::Gaussian) {
             // consecutive taps differ by 1 px: exp(-a (s+1)^2) = exp(-a s^2) exp(-a (2 s + 1)),
             // so two exp() per axis instead of one per tap (this loop is the hot path of splatting)

@@ -36,10 +36,10 @@ inline bool make_hit_record(const TopLevel& top, const Settings& s, const ParamS
     return true;
 }
 
-// Shadow-ray origin: off the surface by more than float32 rounding of the hit.
-inline Vec3 shadow_origin(const Settings& s, const Vec3& x, const Vec3& n) {
+// Shadow-ray origin on mesh m: off the surface by more than float32 rounding of the hit.
+inline Vec3 shadow_origin(const Settings& s, int m, const Vec3& x, const Vec3& n) {
     const double scale = std::max({std::fabs(x.x), std::fabs(x.y), std::fabs(x.z)});
-    return x + (s.ray_eps + 1e-5 * scale) * n;
+    return x + (s.ray_eps(m) + kFloatOffset * scale) * n;
 }
 
 inline RTCRay single_ray(const Vec3& o, const Vec3& dir, double tnear, double tfar) {
@@ -55,14 +55,17 @@ inline RTCRay single_ray(const Vec3& o, const Vec3& dir, double tnear, double tf
     return r;
 }
 
-// Whether anything lies on o + t dir for t in (0, tfar).
-inline bool occluded(const TopLevel& top, const Vec3& o, const Vec3& dir, double tfar) {
-    RTCIntersectContext ctx;
-    rtcInitIntersectContext(&ctx);
-    RTCRay r = single_ray(o, dir, 0.0, tfar);
-    rtcOccluded1(top.scene(), &ctx, &r);
-    return r.tfar < 0;
-}
+// Faces a ray ignores: those of the edge or curve being sampled (rounding can
+// put a grazing ray on them).
+struct SkipFaces {
+    int mesh[2] = {-1, -1};
+    int64_t face[2] = {-1, -1};
+    bool has(unsigned m, unsigned f) const {
+        for (int k = 0; k < 2; ++k)
+            if (mesh[k] == static_cast<int>(m) && face[k] == static_cast<int64_t>(f)) return true;
+        return false;
+    }
+};
 
 struct SingleHit {
     bool hit = false;
@@ -70,11 +73,12 @@ struct SingleHit {
     double b1 = 0, b2 = 0, t = 0;
 };
 
-inline SingleHit first_hit(const TopLevel& top, const Vec3& o, const Vec3& dir, double tnear) {
+inline SingleHit first_hit(const TopLevel& top, const Vec3& o, const Vec3& dir, double tnear,
+                           double tfar = std::numeric_limits<double>::infinity()) {
     RTCIntersectContext ctx;
     rtcInitIntersectContext(&ctx);
     RTCRayHit rh;
-    rh.ray = single_ray(o, dir, tnear, std::numeric_limits<double>::infinity());
+    rh.ray = single_ray(o, dir, tnear, tfar);
     rh.hit.geomID = RTC_INVALID_GEOMETRY_ID;
     rh.hit.instID[0] = RTC_INVALID_GEOMETRY_ID;
     rtcIntersect1(top.scene(), &ctx, &rh);
@@ -89,14 +93,34 @@ inline SingleHit first_hit(const TopLevel& top, const Vec3& o, const Vec3& dir, 
     return h;
 }
 
+// First hit along o + t dir, t in (tnear, tfar), that is not one of `skip`.
+inline SingleHit first_hit_except(const TopLevel& top, const Vec3& o, const Vec3& dir, double tnear, double tfar,
+                                  const SkipFaces& skip) {
+    for (int tries = 0; tries < 4; ++tries) {
+        const SingleHit h = first_hit(top, o, dir, tnear, tfar);
+        if (!h.hit || !skip.has(h.mesh, h.face)) return h;
+        tnear = h.t * (1.0 + 1e-6) + 1e-30;
+    }
+    return SingleHit{};
+}
+
+// Whether anything lies on o + t dir for t in (0, tfar).
+inline bool occluded(const TopLevel& top, const Vec3& o, const Vec3& dir, double tfar) {
+    RTCIntersectContext ctx;
+    rtcInitIntersectContext(&ctx);
+    RTCRay r = single_ray(o, dir, 0.0, tfar);
+    rtcOccluded1(top.scene(), &ctx, &r);
+    return r.tfar < 0;
+}
+
 // Bit l set when light l is above the surface and unoccluded (as in the camera samples).
-inline uint64_t light_visibility(const TopLevel& top, const Settings& s, const ParamSet& p, const Vec3& xw,
+inline uint64_t light_visibility(const TopLevel& top, const Settings& s, const ParamSet& p, int m, const Vec3& xw,
                                  const Vec3& nw) {
     uint64_t bits = 0;
     for (int l = 0; l < p.num_lights; ++l) {
         const Vec3 lp = p.light_p(l);
         if (!(dot(nw, lp - xw) > 0)) continue;
-        const Vec3 o = shadow_origin(s, xw, nw);
+        const Vec3 o = shadow_origin(s, m, xw, nw);
         if (!occluded(top, o, lp - o, kShadowRayEnd)) bits |= uint64_t{1} << l;
     }
     return bits;

@@ -2,6 +2,7 @@
 
 #include <cmath>
 #include <limits>
+#include <numeric>
 
 #include "boundary_terms.h"
 #include "hit_record.h"
@@ -31,14 +32,6 @@ void make_primary_packet(const Settings& s, const Mat3& Rc, const Vec3& tc, cons
     }
 }
 
-std::vector<double> background_image(const Settings& s) {
-    // Misses contribute W (b - b) = 0: the constant background is a control
-    // variate, so a constant background is exact in every pixel, and the
-    // image is b + sum_i W (L_i - b) / spp, still linear and unbiased.
-    std::vector<double> img(static_cast<size_t>(s.intr.width) * s.intr.height * 3);
-    for (size_t i = 0; i < img.size(); ++i) img[i] = s.background[i % 3];
-    return img;
-}
 }  // namespace
 
 Integrator::Integrator(const std::vector<std::shared_ptr<MeshBVH>>& meshes, const Settings& settings,
@@ -50,22 +43,21 @@ int Integrator::num_bands() const {
     return (rows + kBandRows - 1) / kBandRows;
 }
 
-void Integrator::splat_bands(const double base[3], const std::function<void(int, const ImageView&)>& f,
-                             const Poll& poll, ImageOut out) const {
-    // Each band splats into a private strip (its rows plus the filter's reach);
-    // every pixel is then base + the strips that cover it, added in band
-    // order: no locks, no barrier between bands, and the same sum on any
-    // thread count.
-    const int n = num_bands(), W = s_.intr.width, H = s_.intr.height;
+// Each task splats into a private strip of rows [rows[k].first, rows[k].second);
+// every pixel is then base + the strips that cover it, added in task order: no
+// locks, no barrier between tasks, and the same sum on any thread count.
+// `rows` must be sorted by first row (bands, and chunks of band-ordered records, are).
+void splat_strips(const Settings& s, const std::vector<std::pair<int, int>>& rows, const double base[3],
+                  const std::function<void(int, const ImageView&)>& f, const Poll& poll, ImageOut out) {
+    const int n = static_cast<int>(rows.size()), W = s.intr.width, H = s.intr.height;
     std::vector<ImageView> strips(n);
     std::vector<std::vector<double>> storage(n);
     for (int k = 0; k < n; ++k) {
-        const int y0 = -band_px_ + k * kBandRows;
-        const int row0 = std::max(0, y0 - band_px_), row1 = std::min(H, y0 + kBandRows + band_px_);
+        const int row0 = std::max(0, rows[k].first), row1 = std::min(H, rows[k].second);
         strips[k] = ImageView{nullptr, W, row0, std::max(row0, row1)};
     }
     parallel_for(
-        n, s_.threads,
+        n, s.threads,
         [&](int k) {
             storage[k].assign(static_cast<size_t>(strips[k].row1 - strips[k].row0) * W * 3, 0.0);
             strips[k].data = storage[k].data();
@@ -73,10 +65,9 @@ void Integrator::splat_bands(const double base[3], const std::function<void(int,
         },
         poll);
     const size_t row_len = static_cast<size_t>(W) * 3;
-    int first = 0;  // first band that may cover the row
     std::vector<double> acc(row_len);
-    for (int row = 0; row < H; ++row) {
-        while (first < n && strips[first].row1 <= row) ++first;
+    for (int row = 0, first = 0; row < H; ++row) {
+        while (first < n && strips[first].row1 <= row) ++first;  // a finished prefix
         for (size_t i = 0; i < row_len; ++i) acc[i] = base[i % 3];
         for (int k = first; k < n && strips[k].row0 <= row; ++k) {
             if (row >= strips[k].row1) continue;
@@ -87,6 +78,17 @@ void Integrator::splat_bands(const double base[3], const std::function<void(int,
         if (out.f32)
             for (size_t i = 0; i < row_len; ++i) out.f32[row * row_len + i] = static_cast<float>(acc[i]);
     }
+}
+
+void Integrator::splat_bands(const double base[3], const std::function<void(int, const ImageView&)>& f,
+                             const Poll& poll, ImageOut out) const {
+    // a band's samples reach its rows plus the filter's reach
+    std::vector<std::pair<int, int>> rows(num_bands());
+    for (int k = 0; k < num_bands(); ++k) {
+        const int y0 = -band_px_ + k * kBandRows;
+        rows[k] = {y0 - band_px_, y0 + kBandRows + band_px_};
+    }
+    splat_strips(s_, rows, base, f, poll, out);
 }
 
 template <bool kStoreDensity, class Consume>
@@ -136,7 +138,7 @@ void Integrator::trace_packet(const int* valid, const double* us, const double* 
             if (!hit[i]) continue;
             const Vec3 d = lp - xw[i];
             if (!(dot(nw[i], d) > 0)) continue;  // light behind the surface: no contribution, no ray
-            const Vec3 o = shadow_origin(s_, xw[i], nw[i]);
+            const Vec3 o = shadow_origin(s_, rec[i].mesh, xw[i], nw[i]);
             set_shadow_lane(sr, i, o, lp - o);
             svalid[i] = -1;
             any = true;
@@ -202,7 +204,8 @@ void Integrator::band_hits(int band, const SampleCache* cache, Consume&& consume
 void Integrator::image(const Poll& poll, SampleCache* keep, ImageOut out) const {
     const double w = 1.0 / s_.spp;
     // Misses contribute W (b - b) = 0: the constant background is a control
-    // variate (see background_image).
+    // variate, so a constant background is exact in every pixel, and the
+    // image is b + sum_i W (L_i - b) / spp, still linear and unbiased.
     splat_bands(
         s_.background,
         [&](int band, const ImageView& strip) {
@@ -309,7 +312,7 @@ int64_t Integrator::rays_only(const Poll& poll) const {
                                       Vec3{rh.hit.Ng_x[i], rh.hit.Ng_y[i], rh.hit.Ng_z[i]});
                         if (dot(ng, dirs[i]) > 0) ng = -ng;
                         if (!(dot(ng, p_.light_p(l) - x) > 0)) continue;
-                        const Vec3 o = shadow_origin(s_, x, (1.0 / length(ng)) * ng);
+                        const Vec3 o = shadow_origin(s_, int(rh.hit.instID[0][i]), x, (1.0 / length(ng)) * ng);
                         set_shadow_lane(sr, i, o, p_.light_p(l) - o);
                         sv[i] = -1;
                         counts[band] += 1;
@@ -326,21 +329,64 @@ int64_t Integrator::rays_only(const Poll& poll) const {
     return total;
 }
 
-std::vector<double> shade_image(const std::vector<HitRecord>& recs, const Settings& s, const ParamSet& p) {
-    std::vector<double> img = background_image(s);
+namespace {
+// shade(): records in chunks of kRecordChunk (in band order); samples moved
+// away from their traced pose may land anywhere, so each chunk's strip spans
+// the rows its moved samples reach (a first pass finds them).
+template <class Splat>
+std::vector<double> shade_splat(const std::vector<HitRecord>& recs, const Settings& s, const ParamSet& p,
+                                const double base[3], const Poll& poll, Splat&& splat) {
+    const int n = static_cast<int>((recs.size() + kRecordChunk - 1) / kRecordChunk);
+    std::vector<std::pair<int, int>> rows(n, {0, 0});
+    const int reach = static_cast<int>(std::ceil(s.filter.radius)) + 1;
+    parallel_for(
+        n, s.threads,
+        [&](int chunk) {
+            const size_t lo = static_cast<size_t>(chunk) * kRecordChunk, hi = std::min(recs.size(), lo + kRecordChunk);
+            double vmin = INFINITY, vmax = -INFINITY;
+            for (size_t i = lo; i < hi; ++i) {
+                const SampleEval e = evaluate_sample(recs[i], s, p, false);
+                if (!e.valid || !(std::fabs(e.proj.v) < 1e9)) continue;
+                vmin = std::min(vmin, e.proj.v);
+                vmax = std::max(vmax, e.proj.v);
+            }
+            if (vmin <= vmax)
+                rows[chunk] = {static_cast<int>(std::max(-1.0, std::min<double>(s.intr.height, std::floor(vmin)))) - reach,
+                               static_cast<int>(std::max(-1.0, std::min<double>(s.intr.height, std::floor(vmax)))) + reach};
+        },
+        poll);
+    // strips must be sorted by first row for the reduction: order the chunks so, keep their own order on ties
+    std::vector<int> order(n);
+    std::iota(order.begin(), order.end(), 0);
+    std::stable_sort(order.begin(), order.end(), [&](int a, int b) { return rows[a].first < rows[b].first; });
+    std::vector<std::pair<int, int>> sorted(n);
+    for (int k = 0; k < n; ++k) sorted[k] = rows[order[k]];
+    std::vector<double> img(static_cast<size_t>(s.intr.width) * s.intr.height * 3);
     const double w = 1.0 / s.spp;
-    const ImageView view{img.data(), s.intr.width, 0, s.intr.height};
-    for (const HitRecord& r : recs) splat_primal(evaluate_sample(r, s, p, false), s, w, view);
+    splat_strips(
+        s, sorted, base,
+        [&](int k, const ImageView& strip) {
+            const size_t lo = static_cast<size_t>(order[k]) * kRecordChunk, hi = std::min(recs.size(), lo + kRecordChunk);
+            for (size_t i = lo; i < hi; ++i) splat(recs[i], w, strip);
+        },
+        poll, ImageOut{img.data(), nullptr});
     return img;
+}
+}  // namespace
+
+std::vector<double> shade_image(const std::vector<HitRecord>& recs, const Settings& s, const ParamSet& p,
+                                const Poll& poll) {
+    return shade_splat(recs, s, p, s.background, poll, [&](const HitRecord& r, double w, const ImageView& strip) {
+        splat_primal(evaluate_sample(r, s, p, false), s, w, strip);
+    });
 }
 
 std::vector<double> shade_tangent(const std::vector<HitRecord>& recs, const Settings& s, const ParamSet& p,
-                                  const ParamSet& d) {
-    std::vector<double> img(static_cast<size_t>(s.intr.width) * s.intr.height * 3, 0.0);
-    const double w = 1.0 / s.spp;
-    const ImageView view{img.data(), s.intr.width, 0, s.intr.height};
-    for (const HitRecord& r : recs) splat_tangent(evaluate_sample(r, s, p, false), r, s, p, d, w, view);
-    return img;
+                                  const ParamSet& d, const Poll& poll) {
+    const double zero[3] = {0, 0, 0};
+    return shade_splat(recs, s, p, zero, poll, [&](const HitRecord& r, double w, const ImageView& strip) {
+        splat_tangent(evaluate_sample(r, s, p, false), r, s, p, d, w, strip);
+    });
 }
 
 ParamSet shade_gradient(const std::vector<HitRecord>& recs, const Settings& s, const ParamSet& p,

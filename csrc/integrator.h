@@ -69,9 +69,10 @@ class Integrator {
 };
 
 // shade(): the same three modes over stored records (see HitRecord).
-std::vector<double> shade_image(const std::vector<HitRecord>& recs, const Settings& s, const ParamSet& p);
+std::vector<double> shade_image(const std::vector<HitRecord>& recs, const Settings& s, const ParamSet& p,
+                                const Poll& poll);
 std::vector<double> shade_tangent(const std::vector<HitRecord>& recs, const Settings& s, const ParamSet& p,
-                                  const ParamSet& direction);
+                                  const ParamSet& direction, const Poll& poll);
 ParamSet shade_gradient(const std::vector<HitRecord>& recs, const Settings& s, const ParamSet& p,
                         const double* grad_image, const Poll& poll);
 

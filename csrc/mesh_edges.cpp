@@ -1,114 +1,285 @@
 #include "mesh_edges.h"
 
 #include <algorithm>
+#include <array>
 #include <cmath>
 #include <numeric>
-
-#include "linalg.h"
+#include <unordered_map>
 
 namespace tigd {
 
 namespace {
-struct HalfEdge {
-    uint32_t lo, hi;  // sorted vertex pair
-    uint32_t face;
-    bool forward;     // the face traverses lo -> hi
+// Vertices closer than this fraction of their shortest incident edge are one
+// vertex: float round-off of a file's duplicated positions, never a feature.
+constexpr double kWeldRel = 1e-5;
+// A fold whose opposite vertex lies within this sine of the face's plane is
+// flat; larger folds decide convexity (a relative, scale-free measure).
+constexpr double kFlatSine = 1e-7;
+// Planar: every vertex within this fraction of the mesh's size of one plane.
+constexpr double kPlanarRel = 1e-6;
+
+struct UnionFind {
+    std::vector<int64_t> parent;
+    explicit UnionFind(size_t n) : parent(n) { std::iota(parent.begin(), parent.end(), 0); }
+    int64_t find(int64_t i) {
+        while (parent[i] != i) i = parent[i] = parent[parent[i]];
+        return i;
+    }
+    void join(int64_t a, int64_t b) {  // the smaller index stays the root: deterministic representatives
+        a = find(a);
+        b = find(b);
+        if (a != b) parent[std::max(a, b)] = std::min(a, b);
+    }
 };
 
 Vec3 vtx(const std::vector<double>& v, uint32_t i) { return {v[3 * i], v[3 * i + 1], v[3 * i + 2]}; }
 
-int64_t find_root(std::vector<int64_t>& parent, int64_t i) {
-    while (parent[i] != i) i = parent[i] = parent[parent[i]];
-    return i;
+// weld[i]: the welded id of input vertex i (dense ids in order of first appearance).
+std::vector<uint32_t> weld_vertices(const std::vector<double>& v, const std::vector<uint32_t>& faces,
+                                    std::vector<Vec3>& points) {
+    const size_t nv = v.size() / 3, nf = faces.size() / 3;
+    std::vector<double> tol(nv, 0.0);  // 0 for a vertex no face uses: only exact duplicates weld to it
+    std::vector<double> shortest(nv, INFINITY);
+    for (size_t f = 0; f < nf; ++f)
+        for (int k = 0; k < 3; ++k) {
+            const uint32_t a = faces[3 * f + k], b = faces[3 * f + (k + 1) % 3];
+            const double l = length(vtx(v, a) - vtx(v, b));
+            if (l > 0) {
+                shortest[a] = std::min(shortest[a], l);
+                shortest[b] = std::min(shortest[b], l);
+            }
+        }
+    double cell = 0;
+    for (size_t i = 0; i < nv; ++i) {
+        if (std::isfinite(shortest[i])) tol[i] = kWeldRel * shortest[i];
+        cell = std::max(cell, tol[i]);
+    }
+    UnionFind uf(nv);
+    if (!(cell > 0)) cell = 1.0;  // nothing but exact duplicates can weld
+    struct KeyHash {
+        size_t operator()(const std::array<int64_t, 3>& k) const {
+            return static_cast<size_t>(k[0] * 73856093LL ^ k[1] * 19349663LL ^ k[2] * 83492791LL);
+        }
+    };
+    std::unordered_map<std::array<int64_t, 3>, std::vector<uint32_t>, KeyHash> grid;
+    grid.reserve(nv);
+    auto key_of = [&](const Vec3& p) {
+        return std::array<int64_t, 3>{static_cast<int64_t>(std::floor(p.x / cell)),
+                                      static_cast<int64_t>(std::floor(p.y / cell)),
+                                      static_cast<int64_t>(std::floor(p.z / cell))};
+    };
+    for (size_t i = 0; i < nv; ++i) {
+        const Vec3 p = vtx(v, static_cast<uint32_t>(i));
+        const std::array<int64_t, 3> k = key_of(p);
+        for (int64_t dx = -1; dx <= 1; ++dx)
+            for (int64_t dy = -1; dy <= 1; ++dy)
+                for (int64_t dz = -1; dz <= 1; ++dz) {
+                    auto it = grid.find({k[0] + dx, k[1] + dy, k[2] + dz});
+                    if (it == grid.end()) continue;
+                    for (uint32_t j : it->second) {
+                        const Vec3 q = vtx(v, j);
+                        const double d = length(p - q);
+                        if (d == 0 || d <= std::min(tol[i], tol[j])) uf.join(static_cast<int64_t>(i), j);
+                    }
+                }
+        grid[k].push_back(static_cast<uint32_t>(i));
+    }
+    std::vector<uint32_t> weld(nv);
+    std::vector<int64_t> dense(nv, -1);
+    for (size_t i = 0; i < nv; ++i) {
+        const int64_t r = uf.find(static_cast<int64_t>(i));
+        if (dense[r] < 0) {
+            dense[r] = static_cast<int64_t>(points.size());
+            points.push_back(vtx(v, static_cast<uint32_t>(r)));
+        }
+        weld[i] = static_cast<uint32_t>(dense[r]);
+    }
+    return weld;
 }
 
-// Sign of the opposite vertex of face g with respect to face f's plane: <= 0
-// everywhere for an outward-oriented convex surface, >= 0 for an inward one.
-double fold(const std::vector<double>& v, const std::vector<uint32_t>& faces, uint32_t f, uint32_t g) {
-    const Vec3 a = vtx(v, faces[3 * f]), b = vtx(v, faces[3 * f + 1]), c = vtx(v, faces[3 * f + 2]);
-    const Vec3 n = cross(b - a, c - a);
-    double best = 0;  // the vertex of g farthest from f's plane (the two shared ones give ~0)
-    for (int k = 0; k < 3; ++k) {
-        const double d = dot(n, vtx(v, faces[3 * g + k]) - a);
-        if (std::fabs(d) > std::fabs(best)) best = d;
-    }
-    return best;
-}
-bool is_planar(const std::vector<double>& v, const std::vector<uint32_t>& faces, double scale) {
-    Vec3 n, a;  // plane of the largest face
+struct HalfEdge {
+    uint32_t lo, hi;   // welded end points, sorted
+    uint32_t face;     // input face id
+    uint32_t opposite; // welded vertex of the face opposite the edge
+    bool forward;      // the face (as written) traverses lo -> hi
+};
+
+bool is_planar(const std::vector<Vec3>& pts, const std::vector<std::array<uint32_t, 3>>& tris, const Vec3& centre,
+               double size) {
+    Vec3 n;
     double best = 0;
-    for (size_t f = 0; 3 * f < faces.size(); ++f) {
-        const Vec3 p = vtx(v, faces[3 * f]);
-        const Vec3 c = cross(vtx(v, faces[3 * f + 1]) - p, vtx(v, faces[3 * f + 2]) - p);
-        if (length(c) > best) { best = length(c); n = c; a = p; }
+    for (const auto& t : tris) {
+        const Vec3 c = cross(pts[t[1]] - pts[t[0]], pts[t[2]] - pts[t[0]]);
+        if (length(c) > best) { best = length(c); n = c; }
     }
     if (!(best > 0)) return false;
     n = (1.0 / best) * n;
-    for (size_t i = 0; 3 * i < v.size(); ++i)
-        if (std::fabs(dot(n, vtx(v, static_cast<uint32_t>(i)) - a)) > 1e-9 * scale) return false;
+    const Vec3 a = pts[tris[0][0]] - centre;
+    for (const Vec3& p : pts)
+        if (std::fabs(dot(n, (p - centre) - a)) > kPlanarRel * size) return false;
     return true;
 }
 }  // namespace
 
 MeshEdges build_mesh_edges(const std::vector<double>& vertices, const std::vector<uint32_t>& faces) {
+    MeshEdges out;
+    out.weld = weld_vertices(vertices, faces, out.point);
+    // Everything below works in coordinates centred on the mesh, so that no
+    // tolerance depends on where the mesh sits in the world.
+    Vec3 lo{INFINITY, INFINITY, INFINITY}, hi{-INFINITY, -INFINITY, -INFINITY};
+    for (const Vec3& p : out.point)
+        for (int k = 0; k < 3; ++k) { lo[k] = std::min(lo[k], p[k]); hi[k] = std::max(hi[k], p[k]); }
+    const Vec3 centre = 0.5 * (lo + hi);
+    out.size = out.point.empty() ? 0.0 : length(hi - lo);
+
+    // welded triangles, each geometric triangle once
     const size_t nf = faces.size() / 3;
+    std::vector<std::array<uint32_t, 3>> tris;
+    std::vector<uint32_t> tri_face;
+    {
+        std::vector<std::pair<std::array<uint32_t, 3>, uint32_t>> keyed;
+        keyed.reserve(nf);
+        for (size_t f = 0; f < nf; ++f) {
+            std::array<uint32_t, 3> w{out.weld[faces[3 * f]], out.weld[faces[3 * f + 1]], out.weld[faces[3 * f + 2]]};
+            if (w[0] == w[1] || w[1] == w[2] || w[0] == w[2]) continue;  // collapsed by welding: no area
+            std::array<uint32_t, 3> key = w;
+            std::sort(key.begin(), key.end());
+            keyed.push_back({key, static_cast<uint32_t>(f)});
+        }
+        std::stable_sort(keyed.begin(), keyed.end(),
+                         [](const auto& a, const auto& b) { return a.first < b.first; });
+        for (size_t i = 0; i < keyed.size(); ++i) {
+            if (i > 0 && keyed[i].first == keyed[i - 1].first) continue;  // a duplicate sheet
+            const uint32_t f = keyed[i].second;
+            tris.push_back({out.weld[faces[3 * f]], out.weld[faces[3 * f + 1]], out.weld[faces[3 * f + 2]]});
+            tri_face.push_back(f);
+        }
+        // back to face order, so that edges come out in a stable order
+        std::vector<size_t> order(tris.size());
+        std::iota(order.begin(), order.end(), 0);
+        std::sort(order.begin(), order.end(), [&](size_t a, size_t b) { return tri_face[a] < tri_face[b]; });
+        std::vector<std::array<uint32_t, 3>> t2;
+        std::vector<uint32_t> f2;
+        for (size_t i : order) { t2.push_back(tris[i]); f2.push_back(tri_face[i]); }
+        tris.swap(t2);
+        tri_face.swap(f2);
+    }
+    out.planar = !tris.empty() && is_planar(out.point, tris, centre, out.size);
+
     std::vector<HalfEdge> half;
-    half.reserve(3 * nf);
-    for (size_t f = 0; f < nf; ++f)
+    half.reserve(3 * tris.size());
+    for (size_t t = 0; t < tris.size(); ++t)
         for (int k = 0; k < 3; ++k) {
-            const uint32_t a = faces[3 * f + k], b = faces[3 * f + (k + 1) % 3];
-            if (a == b) continue;
-            half.push_back({std::min(a, b), std::max(a, b), static_cast<uint32_t>(f), a < b});
+            const uint32_t a = tris[t][k], b = tris[t][(k + 1) % 3], c = tris[t][(k + 2) % 3];
+            half.push_back({std::min(a, b), std::max(a, b), static_cast<uint32_t>(t), c, a < b});
         }
     std::sort(half.begin(), half.end(), [](const HalfEdge& x, const HalfEdge& y) {
         return x.lo != y.lo ? x.lo < y.lo : (x.hi != y.hi ? x.hi < y.hi : x.face < y.face);
     });
-    MeshEdges out;
-    out.face_normal.resize(3 * nf);
-    for (size_t f = 0; f < nf; ++f) {
-        const Vec3 a = vtx(vertices, faces[3 * f]);
-        const Vec3 n = cross(vtx(vertices, faces[3 * f + 1]) - a, vtx(vertices, faces[3 * f + 2]) - a);
-        for (int k = 0; k < 3; ++k) out.face_normal[3 * f + k] = n[k];
-    }
-    bool closed = nf > 0, oriented = true;
-    std::vector<int64_t> parent(nf);
-    std::iota(parent.begin(), parent.end(), 0);
-    double scale = 0;
-    for (double x : vertices) scale = std::max(scale, std::fabs(x));
-    const double tol = 1e-9 * scale * scale * scale;  // fold() is a volume
-    int convex_sign = 0;
-    bool locally_convex = true;
+
+    // edges, and the face graph for orientation and connectivity
+    std::vector<std::array<int64_t, 2>> links;  // pairs of triangles sharing a manifold edge
+    std::vector<char> same_direction;           // whether they traverse it the same way
+    bool closed = !tris.empty();
+    UnionFind components(tris.size());
     for (size_t i = 0; i < half.size();) {
         size_t j = i;
         while (j < half.size() && half[j].lo == half[i].lo && half[j].hi == half[i].hi) ++j;
-        out.vertex.push_back(half[i].lo);
-        out.vertex.push_back(half[i].hi);
-        out.face.push_back(half[i].face);
-        if (j - i == 1) {
-            out.face.push_back(MeshEdges::kNone);
+        for (size_t k = i + 1; k < j; ++k) components.join(half[i].face, half[k].face);
+        if (j - i > 2) {
+            ++out.non_manifold;
             closed = false;
-        } else if (j - i == 2) {
-            const uint32_t f = half[i].face, g = half[i + 1].face;
-            out.face.push_back(g);
-            if (half[i].forward == half[i + 1].forward) oriented = false;
-            parent[find_root(parent, f)] = find_root(parent, g);
-            const double d = fold(vertices, faces, f, g);
-            const int sgn = d > tol ? 1 : (d < -tol ? -1 : 0);
-            if (sgn != 0) {
-                if (convex_sign == 0) convex_sign = sgn;
-                else if (sgn != convex_sign) locally_convex = false;
-            }
         } else {
-            out.face.push_back(MeshEdges::kNonManifold);
-            closed = false;
+            out.vertex.push_back(half[i].lo);
+            out.vertex.push_back(half[i].hi);
+            out.face.push_back(tri_face[half[i].face]);
+            out.opposite.push_back(half[i].opposite);
+            if (j - i == 1) {
+                out.face.push_back(MeshEdges::kNone);
+                out.opposite.push_back(half[i].opposite);
+                closed = false;
+            } else {
+                out.face.push_back(tri_face[half[i + 1].face]);
+                out.opposite.push_back(half[i + 1].opposite);
+                links.push_back({half[i].face, half[i + 1].face});
+                same_direction.push_back(half[i].forward == half[i + 1].forward);
+            }
         }
         i = j;
     }
-    int64_t components = 0;
-    for (size_t f = 0; f < nf; ++f) components += find_root(parent, static_cast<int64_t>(f)) == static_cast<int64_t>(f);
-    out.convex = closed && oriented && locally_convex && components == 1;
-    out.planar = is_planar(vertices, faces, scale);
+    int64_t count = 0;
+    for (size_t t = 0; t < tris.size(); ++t) count += components.find(static_cast<int64_t>(t)) == static_cast<int64_t>(t);
+    if (!closed || count != 1) return out;  // open, non-manifold or in pieces: can hide itself
+
+    // Orient the faces consistently (breadth-first over the manifold edges),
+    // whatever the file's winding; a conflict means a non-orientable surface.
+    std::vector<std::vector<std::pair<int64_t, bool>>> adj(tris.size());
+    for (size_t k = 0; k < links.size(); ++k) {
+        adj[links[k][0]].push_back({links[k][1], same_direction[k] != 0});
+        adj[links[k][1]].push_back({links[k][0], same_direction[k] != 0});
+    }
+    std::vector<int> flip(tris.size(), -1);
+    std::vector<int64_t> queue{0};
+    flip[0] = 0;
+    for (size_t q = 0; q < queue.size(); ++q) {
+        const int64_t t = queue[q];
+        for (const auto& [u, same] : adj[t]) {
+            const int want = same ? 1 - flip[t] : flip[t];  // traversing it the same way: one of them is flipped
+            if (flip[u] < 0) {
+                flip[u] = want;
+                queue.push_back(u);
+            } else if (flip[u] != want) {
+                return out;  // non-orientable
+            }
+        }
+    }
+    // Locally convex: every fold bends the same way, measured as a sine (scale-free).
+    int sign = 0;
+    for (size_t k = 0; k < links.size(); ++k) {
+        const auto& f = tris[links[k][0]];
+        const Vec3 a = out.point[f[0]] - centre;
+        Vec3 n = cross(out.point[f[1]] - out.point[f[0]], out.point[f[2]] - out.point[f[0]]);
+        if (flip[links[k][0]]) n = -n;
+        const double nl = length(n);
+        if (!(nl > 0)) continue;
+        const auto& g = tris[links[k][1]];
+        double best = 0;  // the vertex of g off f's plane (the shared two give ~0)
+        for (int c = 0; c < 3; ++c) {
+            const Vec3 d = (out.point[g[c]] - centre) - a;
+            const double dl = length(d);
+            if (!(dl > 0)) continue;
+            const double s = dot(n, d) / (nl * dl);
+            if (std::fabs(s) > std::fabs(best)) best = s;
+        }
+        const int sg = best > kFlatSine ? 1 : (best < -kFlatSine ? -1 : 0);
+        if (sg == 0) continue;
+        if (sign == 0) sign = sg;
+        else if (sg != sign) return out;
+    }
+    out.convex = true;
     return out;
+}
+
+namespace {
+// Sides of the edge's two opposite vertices with respect to a plane through
+// the edge with normal m: a contour when they agree.
+bool contour_from_normal(const MeshEdges& E, int64_t e, const Vec3& m, int& inside) {
+    inside = 0;
+    if (E.face[2 * e + 1] == MeshEdges::kNone) return true;
+    const Vec3 a = E.end(e, 0);
+    const double s0 = dot(m, E.opposite_point(e, 0) - a), s1 = dot(m, E.opposite_point(e, 1) - a);
+    inside = std::fabs(s0) >= std::fabs(s1) ? 0 : 1;
+    return s0 * s1 >= 0 && (s0 != 0 || s1 != 0);
+}
+}  // namespace
+
+bool is_contour_from_point(const MeshEdges& E, int64_t e, const Vec3& eye, int& inside) {
+    const Vec3 a = E.end(e, 0), b = E.end(e, 1);
+    return contour_from_normal(E, e, cross(a - eye, b - a), inside);
+}
+
+bool is_contour_from_direction(const MeshEdges& E, int64_t e, const Vec3& direction, int& inside) {
+    return contour_from_normal(E, e, cross(direction, E.end(e, 1) - E.end(e, 0)), inside);
 }
 
 }  // namespace tigd

@@ -1,25 +1,48 @@
-// Edge topology of a triangle mesh, for the boundary terms: which two faces
-// meet at every edge, and whether the mesh is a closed convex surface (then
-// it cannot occlude or shadow itself, so scene analysis can skip it; so
-// can a planar mesh).
+// The geometric edge structure of a triangle mesh, built from positions, not
+// from how the file encodes them: vertices are welded by position (files
+// split them along UV seams, flat-shaded glTF and STL split them at every
+// face), faces that repeat the same welded triangle (a double-sided card made
+// of two copies) count once, and nothing depends on face winding. The
+// boundary terms sample its edges and the scene analysis (terms="auto")
+// reads its flags, so the two cannot disagree.
 #pragma once
 #include <cstdint>
 #include <vector>
 
+#include "linalg.h"
+
 namespace tigd {
 
 struct MeshEdges {
-    static constexpr int64_t kNone = -1;        // open boundary: only one face
-    static constexpr int64_t kNonManifold = -2;  // three or more faces: skipped by the boundary terms
-    std::vector<uint32_t> vertex;  // 2 per edge
-    std::vector<int64_t> face;     // 2 per edge; face[2e + 1] is kNone or kNonManifold when not a 2-face edge
-    bool convex = false;           // closed, connected, consistently oriented, locally convex everywhere
-    bool planar = false;           // every vertex in one plane
-    std::vector<double> face_normal;  // 3 per face, unnormalised (rest frame): contour tests need only signs
-    int64_t size() const { return static_cast<int64_t>(vertex.size() / 2); }
+    static constexpr int64_t kNone = -1;  // open boundary: only one face
+    // welded vertices: positions (rest frame) and the welded id of each input vertex
+    std::vector<Vec3> point;
+    std::vector<uint32_t> weld;
+    // edges with one or two faces (edges with three or more are left out:
+    // no side of them is "outside"); per edge its welded end points, its
+    // faces (input face ids) and the welded vertex opposite the edge in each face
+    std::vector<uint32_t> vertex;    // 2 per edge
+    std::vector<int64_t> face;       // 2 per edge; face[2e + 1] == kNone on an open boundary
+    std::vector<uint32_t> opposite;  // 2 per edge (the second unused on an open boundary)
+    int64_t non_manifold = 0;        // edges with three or more faces (skipped)
+    bool convex = false;             // closed, connected, orientable and locally convex everywhere
+    bool planar = false;             // every vertex in one plane
+    double size = 0;                 // bounding-box diagonal (rest frame)
+    int64_t size_edges() const { return static_cast<int64_t>(vertex.size() / 2); }
+    Vec3 end(int64_t e, int k) const { return point[vertex[2 * e + k]]; }
+    Vec3 opposite_point(int64_t e, int k) const { return point[opposite[2 * e + k]]; }
 };
 
 // vertices: V*3, faces: F*3 (indices validated by the caller).
 MeshEdges build_mesh_edges(const std::vector<double>& vertices, const std::vector<uint32_t>& faces);
+
+// Whether edge e is a contour generator seen from `eye` (rest frame): both
+// of its faces lie on the same side of the plane through the eye and the
+// edge (or it is an open boundary). Independent of winding. `inside` gets
+// the index k (0 or 1) of the face whose opposite vertex lies farthest from
+// that plane: it tells on which side of the edge the surface is.
+bool is_contour_from_point(const MeshEdges& E, int64_t e, const Vec3& eye, int& inside);
+// The same seen from infinitely far along `direction` (a directional light).
+bool is_contour_from_direction(const MeshEdges& E, int64_t e, const Vec3& direction, int& inside);
 
 }  // namespace tigd

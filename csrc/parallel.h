@@ -12,16 +12,52 @@
 #include <mutex>
 #include <stdexcept>
 #include <thread>
+#include <utility>
 #include <vector>
 
 namespace tigd {
 
-// Thrown when poll() asked to stop; the caller translates it (e.g. to KeyboardInterrupt).
+// Thrown when the poll asked to stop; the caller translates it (e.g. to KeyboardInterrupt).
 struct Cancelled : std::exception {
     const char* what() const noexcept override { return "render cancelled"; }
 };
 
-using Poll = std::function<bool()>;  // returns true to cancel
+// Asks a callback (e.g. "was Ctrl-C pressed?") whether to stop, at most once
+// per interval. Only the thread that called into the C++ code uses it: while
+// waiting on workers, and between the serial steps of long computations.
+class Poll {
+  public:
+    static constexpr std::chrono::milliseconds kInterval{50};
+    Poll() = default;
+    explicit Poll(std::function<bool()> ask) : ask_(std::move(ask)), last_(std::chrono::steady_clock::now()) {}
+
+    // True once the callback has asked to stop (or thrown: the error is rethrown by check()).
+    bool stop_requested() const {
+        if (stopped_ || !ask_) return stopped_;
+        const auto now = std::chrono::steady_clock::now();
+        if (now - last_ < kInterval) return false;
+        last_ = now;
+        try {
+            stopped_ = ask_();
+        } catch (...) {
+            error_ = std::current_exception();
+            stopped_ = true;
+        }
+        return stopped_;
+    }
+    // Throws Cancelled (or the callback's own error) when a stop was requested.
+    void check() const {
+        if (!stop_requested()) return;
+        if (error_) std::rethrow_exception(error_);
+        throw Cancelled();
+    }
+
+  private:
+    std::function<bool()> ask_;
+    mutable std::chrono::steady_clock::time_point last_;
+    mutable bool stopped_ = false;
+    mutable std::exception_ptr error_;
+};
 
 inline int resolve_threads(int requested) {
     if (requested > 0) return requested;
@@ -30,6 +66,7 @@ inline int resolve_threads(int requested) {
 
 inline void parallel_for(int n, int threads, const std::function<void(int)>& task, const Poll& poll) {
     if (n <= 0) return;
+    poll.check();
     threads = std::min(resolve_threads(threads), n);
     std::atomic<int> next{0};
     std::atomic<bool> stop{false};
@@ -50,22 +87,34 @@ inline void parallel_for(int n, int threads, const std::function<void(int)>& tas
     };
     std::vector<std::thread> pool;
     pool.reserve(threads);
-    for (int t = 0; t < threads; ++t) pool.emplace_back(worker);
+    for (int t = 0; t < threads; ++t) {
+        try {
+            pool.emplace_back(worker);
+        } catch (...) {  // no more threads: the ones started (or this one) do the work
+            std::lock_guard<std::mutex> lock(mutex);
+            running -= threads - t;
+            break;
+        }
+    }
+    if (pool.empty()) {
+        running = 1;
+        worker();
+    }
     bool cancelled = false;
     {
         std::unique_lock<std::mutex> lock(mutex);
         while (running > 0) {
-            done_cv.wait_for(lock, std::chrono::milliseconds(50));
-            if (running > 0 && poll && !cancelled) {
+            done_cv.wait_for(lock, Poll::kInterval);
+            if (running > 0 && !cancelled) {
                 lock.unlock();
-                if (poll()) { cancelled = true; stop = true; }
+                if (poll.stop_requested()) { cancelled = true; stop = true; }
                 lock.lock();
             }
         }
     }
     for (auto& t : pool) t.join();
     if (error) std::rethrow_exception(error);
-    if (cancelled) throw Cancelled();
+    if (cancelled) poll.check();
 }
 
 }  // namespace tigd

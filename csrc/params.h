@@ -1,6 +1,8 @@
 // The differentiable scene parameters (one layout for values, tangents and
 // gradients) and the fixed render settings.
 #pragma once
+#include <algorithm>
+#include <cmath>
 #include <cstdint>
 #include <vector>
 
@@ -11,6 +13,9 @@
 namespace tigd {
 
 constexpr int kMaxLights = 64;  // visibility is one bit per light
+// Shadow rays start this fraction of the hit's coordinates off the surface:
+// more than the float32 rounding of the hit (hit_record.h: shadow_origin).
+constexpr double kFloatOffset = 1e-5;
 
 // World pose of mesh m: x_world = R_m (x_rest - pivot_m) + pivot_m + t_m.
 // Camera pose (camera-to-world): x_world = cam_R x_cam + cam_t.
@@ -63,9 +68,12 @@ struct Settings {
     uint64_t seed = 0;
     double background[3] = {0, 0, 0};
     std::vector<double> pivots;  // M*3, not differentiated
-    double light_rmin = 1e-6;    // lower bound of the light distance (shading.h)
-    double grazing_cos = 1e-3;   // clamp of the area Jacobian's cosine (camera.h)
-    double ray_eps = 1e-6;       // shadow-ray offset along the normal
+    // Per mesh: its size (bounding-box diagonal). Offsets and clamps at a hit
+    // scale with the mesh that was hit, so a huge floor does not coarsen a small object.
+    std::vector<double> mesh_size;
+    double light_rmin_rel = 1e-4;  // lower bound of the light distance (shading.h), per unit of size
+    double ray_eps_rel = 1e-5;     // shadow-ray offset along the normal, per unit of size
+    double grazing_cos = 1e-3;     // clamp of the area Jacobian's cosine (camera.h)
     int threads = 0;             // 0: all cores
     // Boundary terms (boundary_terms.h), computed by the backward and jvp only.
     bool primary_edges = false;  // occlusion boundaries seen from the camera
@@ -75,7 +83,17 @@ struct Settings {
     // analysis (torchigd/terms.py): a mesh that cannot hide or shadow anything
     // has none worth sampling. Empty: every mesh.
     std::vector<uint8_t> primary_meshes, shadow_meshes;
+    // Mesh pairs (i, j), 2 ints a pair, whose intersection curves are sampled as occlusion boundaries.
+    std::vector<int> intersection_pairs;
     static bool selected(const std::vector<uint8_t>& mask, int m) { return mask.empty() || mask[m] != 0; }
+    double light_rmin(int m) const { return light_rmin_rel * mesh_size[m]; }
+    double ray_eps(int m) const { return ray_eps_rel * mesh_size[m]; }
+    // The largest shadow-ray offset (hit_record.h: shadow_origin) of a hit near x, on any mesh.
+    double shadow_offset(const Vec3& x) const {
+        double largest = 0;
+        for (double size : mesh_size) largest = std::max(largest, ray_eps_rel * size);
+        return largest + kFloatOffset * std::max({std::fabs(x.x), std::fabs(x.y), std::fabs(x.z)});
+    }
 };
 
 // What the backward and shade() need of one traced sample that hit a mesh.

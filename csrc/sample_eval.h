@@ -49,7 +49,7 @@ inline SampleEval evaluate_sample(const HitRecord& r, const Settings& s, const P
     e.valid = true;
     for (int l = 0; l < p.num_lights; ++l) {
         if (!((r.visible >> l) & 1u)) continue;
-        const double g = point_light_term(e.xw, e.nw, p.light_p(l), s.light_rmin).g;
+        const double g = point_light_term(e.xw, e.nw, p.light_p(l), s.light_rmin(m)).g;
         for (int c = 0; c < 3; ++c) e.L[c] += p.albedo[3 * m + c] * kInvPi * p.light_I[3 * l + c] * g;
     }
     return e;
@@ -132,7 +132,7 @@ inline void accumulate_gradient(const SampleEval& e, const HitRecord& r, const S
     Vec3 ds_dxw, ds_dnw;
     for (int l = 0; l < p.num_lights; ++l) {
         if (!((r.visible >> l) & 1u)) continue;
-        const LightTerm lt = point_light_term(e.xw, e.nw, p.light_p(l), s.light_rmin);
+        const LightTerm lt = point_light_term(e.xw, e.nw, p.light_p(l), s.light_rmin(m));
         if (lt.g == 0) continue;
         double kl = 0;
         for (int c = 0; c < 3; ++c) {
@@ -162,7 +162,7 @@ inline void splat_tangent(const SampleEval& e, const HitRecord& r, const Setting
     double dL[3] = {0, 0, 0};
     for (int l = 0; l < p.num_lights; ++l) {
         if (!((r.visible >> l) & 1u)) continue;
-        const LightTerm lt = point_light_term(e.xw, e.nw, p.light_p(l), s.light_rmin);
+        const LightTerm lt = point_light_term(e.xw, e.nw, p.light_p(l), s.light_rmin(m));
         if (lt.g == 0) continue;
         const double dg = dot(lt.dg_dx, dxw - d.light_p(l)) + dot(lt.dg_dn, dnw);
         for (int c = 0; c < 3; ++c) {

@@ -127,3 +127,82 @@ ACCEPTANCE = {
     "bunny_self_rotation": lambda size=64: bunny_self(size, "rotation"),
     "camera_wall": camera_wall,
 }
+
+
+# ---- scenes that break encoding- or scale-dependent boundary terms (issue 16) ----
+
+def far_bunny(size=64, offset=(10.0, 0.0, 0.0), scale=1.0) -> Scene:
+    """bunny_self's rotation scene, scaled and moved far from the origin: the same picture in world coordinates."""
+    off, k = np.asarray(offset, float), float(scale)
+    b = unit_bunny()
+    mesh = torchigd.Mesh(b.vertices * k + off, b.faces, albedo=b.albedo)
+    cam = _camera(size, eye=np.array([2.0, 0.9, 0.9]) * k + off, target=off)
+    light = torchigd.PointLight(np.array([1.5, 2.0, 1.5]) * k + off, 8.0 * k * k)
+    return Scene(f"bunny rotating, scale {k:g}, {np.linalg.norm(off):g} from the origin", [mesh], cam, [light],
+                 "rotation", torch.tensor([0.0, 1.0, 0.0], dtype=F64), 0.5 * _pixel(cam, 2.4 * k) / (0.3 * k))
+
+
+def mixed_winding(size=64) -> Scene:
+    """sphere_floor with 30% of the sphere's faces flipped (scans and ShapeNet files do this): the same picture."""
+    sc = sphere_floor(size)
+    s = sc.meshes[0]
+    faces = s.faces.copy()
+    flip = np.random.default_rng(0).random(len(faces)) < 0.3
+    faces[flip] = faces[flip][:, ::-1]
+    sc.meshes[0] = torchigd.Mesh(s.vertices, faces, albedo=s.albedo)
+    sc.name = "sphere with mixed winding above a floor (sphere y)"
+    return sc
+
+
+def two_sheet_card(size=64) -> Scene:
+    """A double-sided card made of two copies with their own vertices, before a lit wall, moving sideways."""
+    q = quad((0, 0, 0), (0.3, 0, 0), (0, 0.3, 0))
+    card = torchigd.Mesh(np.concatenate([q.vertices, q.vertices]), np.concatenate([q.faces, q.faces[:, ::-1] + 4]))
+    cam = _camera(size)
+    d = torch.zeros(2, 3, dtype=F64)
+    d[0, 0] = 1.0
+    return Scene("two-sheet card before a lit wall (card x)", [card, wall()], cam,
+                 [torchigd.PointLight((0.8, 1.2, 2.0), 6.0)], "translation", d, 0.5 * _pixel(cam, 2.4))
+
+
+def sunk_sphere(size=64) -> Scene:
+    """A sphere pushed 0.14 into the floor, lit from near the camera, moving up: the curve where they meet moves."""
+    sc = sphere_floor(size)
+    sc.meshes[0] = sphere(0.3, centre=(0, -0.36 + 0.3 - 0.14, 0))
+    sc.lights = [torchigd.PointLight((0.2, 1.0, 2.2), 6.0)]
+    sc.name = "sphere sunk into a floor (sphere y)"
+    return sc
+
+
+def distant_light(size=64, factor=300.0) -> Scene:
+    """sphere_floor with its light 300 times farther, as bright on the floor."""
+    sc = sphere_floor(size)
+    sc.lights = [torchigd.PointLight(np.array([0.4, 1.6, 0.6]) * factor, 6.0 * factor**2)]
+    sc.name = f"sphere above a floor, light {factor:g}x farther (sphere y)"
+    return sc
+
+
+def telephoto(size=64, factor=100.0) -> Scene:
+    """bunny_self's rotation scene seen from 100 times farther with the same framing."""
+    sc = bunny_self(size, "rotation")
+    sc.cam = _camera(size, eye=np.array([2.0, 0.9, 0.9]) * factor, fov=30.0 / factor)
+    sc.name = f"bunny rotating, telephoto camera {factor:g}x farther"
+    return sc
+
+
+def unwelded(mesh: torchigd.Mesh) -> torchigd.Mesh:
+    """The same surface with every face on its own three vertices (how STL and flat-shaded glTF store it)."""
+    return torchigd.Mesh(mesh.vertices[mesh.faces].reshape(-1, 3), np.arange(3 * len(mesh.faces)).reshape(-1, 3),
+                         albedo=mesh.albedo, pivot=mesh.pivot)
+
+
+ROBUSTNESS = {
+    "far_bunny": far_bunny,
+    "far_bunny_1e3": lambda size=64: far_bunny(size, offset=(1e4, 0, 0), scale=1e3),
+    "far_bunny_1e-3": lambda size=64: far_bunny(size, offset=(0.01, 0, 0), scale=1e-3),
+    "mixed_winding": mixed_winding,
+    "two_sheet_card": two_sheet_card,
+    "sunk_sphere": sunk_sphere,
+    "distant_light": distant_light,
+    "telephoto": telephoto,
+}

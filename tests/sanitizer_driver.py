@@ -20,8 +20,9 @@ def params(M, L, t=None):
 
 def settings(w, h, filt, spp, M, edges=False):
     return T.Settings(width=w, height=h, fx=w * 1.2, fy=w * 1.2, cx=w / 2, cy=h / 2, filter=filt, spp=spp, seed=3,
-                      background=np.array([0.1, 0.2, 0.3]), pivots=np.zeros((M, 3)), light_rmin=1e-4, ray_eps=1e-5,
-                      grazing_cos=1e-3, threads=2, primary_edges=edges, shadow_edges=edges, edge_spp=8.0)
+                      background=np.array([0.1, 0.2, 0.3]), pivots=np.zeros((M, 3)), mesh_size=[3.5] * M,
+                      light_rmin_rel=1e-4, ray_eps_rel=1e-5, grazing_cos=1e-3, threads=2, primary_edges=edges,
+                      shadow_edges=edges, edge_spp=8.0, intersection_pairs=[0, 1] if edges and M > 1 else [])
 
 
 # a tetrahedron plus degenerate faces
@@ -54,7 +55,7 @@ for (w, h) in ((1, 1), (7, 3), (33, 17)):
 # behind the camera, and the topology flags
 Q = np.array([[-4, -4, -2], [4, -4, -2], [4, 4, -2], [-4, 4, -2.0]])
 quad = T.MeshBVH(Q, np.array([[0, 1, 2], [0, 2, 3]]))
-assert quad.is_planar and not quad.is_convex and quad.num_edges == 5 and not mesh.is_convex
+assert quad.is_planar and not quad.is_convex and quad.num_edges == 5 and mesh.is_convex  # degenerate faces ignored
 for cam_z in (3.0, 0.5, -1.5):
     s = settings(16, 12, 2, 1, 2, True)
     p = params(2, 2)

@@ -28,6 +28,9 @@ class Explanation:
         if "primary" in self.terms:
             lines.append(f"  primary: {e['primary_edges']} silhouette edges, {e['primary_samples']} samples, "
                          f"{e['primary_kept']} with a surface behind them")
+        if e.get("intersection_segments"):
+            lines.append(f"  intersections: {e['intersection_segments']} segments of curves where meshes meet, "
+                         f"{e['intersection_samples']} samples, {e['intersection_kept']} visible")
         if "shadow" in self.terms:
             lines.append(f"  shadow: {e['shadow_edges']} light-silhouette edges, {e['shadow_samples']} samples, "
                          f"{e['shadow_kept']} on visible receivers")

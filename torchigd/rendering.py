@@ -25,8 +25,8 @@ FILTERS = {"box": 0, "tent": 1, "gaussian": 2}
 # Numerical guards (README, "Limits and guarantees"); module constants so that
 # tests can measure their bias.
 GRAZING_COS = 1e-3      # |cos| of the view angle below which the area Jacobian is clamped
-LIGHT_RMIN_REL = 1e-4   # light distance clamp, relative to the scene's size
-RAY_EPS_REL = 1e-5      # shadow-ray offset, relative to the scene's size
+LIGHT_RMIN_REL = 1e-4   # light distance clamp, relative to the size of the mesh hit
+RAY_EPS_REL = 1e-6      # shadow-ray offset, relative to the size of the mesh hit (plus float32 rounding)
 # A render that may be differentiated keeps its hits for the backward/jvp up
 # to this budget; bands beyond it are re-traced. Memory stays bounded at any spp.
 SAMPLE_CACHE_MB = 128
@@ -49,12 +49,11 @@ def _settings_args(meshes, camera, spp, seed, filter, background, threads) -> di
         raise ValueError(f"filter: expected one of {sorted(FILTERS)}, got {filter!r}")
     background = _checks.bounded(_checks.rgb(background, "background"), "background", _checks.MAX_RADIOMETRIC)
     threads = 0 if threads is None else _checks.positive_int(threads, "threads")
-    scale = _scene_scale(meshes)
     return dict(
         width=camera.width, height=camera.height, fx=camera.fx, fy=camera.fy, cx=camera.cx, cy=camera.cy,
         filter=FILTERS[filter], spp=spp, seed=int(seed) & (2**64 - 1), background=background,
-        pivots=np.stack([m.pivot for m in meshes]), light_rmin=LIGHT_RMIN_REL * scale, ray_eps=RAY_EPS_REL * scale,
-        grazing_cos=GRAZING_COS, threads=threads,
+        pivots=np.stack([m.pivot for m in meshes]), mesh_size=[m.size for m in meshes], light_rmin_rel=LIGHT_RMIN_REL,
+        ray_eps_rel=RAY_EPS_REL, grazing_cos=GRAZING_COS, threads=threads,
     )
 
 
@@ -64,6 +63,7 @@ def _make_settings(args: dict, choice=None, edge_spp=4.0):
         **args, primary_edges=bool(choice and choice.primary), shadow_edges=bool(choice and choice.shadow),
         edge_spp=float(edge_spp), primary_meshes=_mask(choice.primary_meshes if choice else None),
         shadow_meshes=_mask(choice.shadow_meshes if choice else None),
+        intersection_pairs=[i for pair in (choice.intersections if choice else []) for i in pair],
     )
 
 
@@ -75,12 +75,6 @@ def _settings(meshes, camera, spp, seed, filter, background, threads, choice=Non
 def _mask(flags):
     """Per-mesh flags for the C++ Settings; an empty list means every mesh."""
     return [] if flags is None else [1 if f else 0 for f in flags]
-
-
-def _scene_scale(meshes) -> float:
-    """Largest bounding-box diagonal: sets the shadow-ray offset and the light-distance clamp."""
-    diag = max(float(np.linalg.norm(hi - lo)) for lo, hi in (m.bounds() for m in meshes))
-    return diag if diag > 0 else 1.0
 
 
 def _paramset(tensors):

@@ -49,6 +49,8 @@ class Mesh:
         self.pivot = self.vertices.mean(axis=0) if pivot is None else _checks.bounded(
             _checks.vec3(pivot, "pivot"), "pivot", _checks.MAX_COORD)
         self._bounds = (self.vertices.min(axis=0), self.vertices.max(axis=0))
+        diag = float(np.linalg.norm(self._bounds[1] - self._bounds[0]))
+        self.size = diag if diag > 0 else max(1.0, float(np.abs(self.vertices).max()))  # offsets scale with it
         self._bvh = None
         self._plane = False
         self._lock = threading.Lock()

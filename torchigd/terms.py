@@ -5,7 +5,8 @@ behind a moving silhouette and no moving shadow edge falls on a visible
 surface. Two boundary terms cover the rest:
 
 - ``primary``: occlusion boundaries seen from the camera (an object in front
-  of a wall, two objects overlapping, a bunny's ear crossing its body);
+  of a wall, two objects overlapping, a bunny's ear crossing its body, and
+  the curve where two meshes pass through each other);
 - ``shadow``: shadow edges of point lights on visible receivers.
 
 ``terms="auto"`` turns each on only when the scene can have it, judged
@@ -34,6 +35,8 @@ class TermChoice:
     # per mesh: whether its contour edges are sampled (None: every mesh)
     primary_meshes: list | None = None
     shadow_meshes: list | None = None
+    # mesh pairs (i, j) whose intersection curves are sampled (part of the primary term)
+    intersections: list = field(default_factory=list)
 
     @property
     def names(self) -> list:
@@ -69,6 +72,11 @@ def _placed(meshes, R, t):
             plane = (Rm @ (plane[0] - m.pivot) + m.pivot + tm, Rm @ plane[1])
         out.append(((centre, float(np.linalg.norm(world - centre, axis=1).max())), world, plane))
     return out
+
+
+def boxes_overlap(a, b) -> bool:
+    """Whether the world bounding boxes (corner arrays) of two placed meshes overlap."""
+    return bool(np.all(a.min(axis=0) <= b.max(axis=0)) and np.all(b.min(axis=0) <= a.max(axis=0)))
 
 
 def overlap_seen_from(eye, a, b) -> bool:
@@ -108,11 +116,16 @@ def choose(terms, meshes, lights, cam_centre, tensors, moving) -> TermChoice:
     ``moving``: the set of resolved keys that are differentiated."""
     if terms == "interior":
         return TermChoice(False, False, ["terms='interior': boundary terms switched off"])
+    R, t, light_pos = tensors
+    M = len(meshes)
     if terms in ("all", "primary", "shadow"):
         shadow = terms != "primary" and bool(lights)
+        placed = _placed(meshes, R, t)
+        crossing = [] if terms == "shadow" else [(i, j) for i in range(M) for j in range(i + 1, M)
+                                                 if boxes_overlap(placed[i][1], placed[j][1])]
         return TermChoice(terms != "shadow", shadow, [f"terms={terms!r}: chosen by the caller"]
-                          + ([] if lights or terms == "primary" else ["no lights: no shadow edges"]))
-    R, t, light_pos = tensors
+                          + ([] if lights or terms == "primary" else ["no lights: no shadow edges"]),
+                          intersections=crossing)
     mesh_moves = any(k in moving for k in _MESH_POSE)
     geometry_moves = mesh_moves or any(k in moving for k in _CAMERA_POSE)
     lights_move = "light_pos" in moving
@@ -120,7 +133,6 @@ def choose(terms, meshes, lights, cam_centre, tensors, moving) -> TermChoice:
         return TermChoice(False, False, ["no pose or light position is differentiated: boundaries do not move"])
     placed = _placed(meshes, R, t)
     concave = [i for i, m in enumerate(meshes) if not (m.bvh.is_convex or m.bvh.is_planar)]
-    M = len(meshes)
     reasons = []
 
     def hiders(eye):
@@ -128,13 +140,17 @@ def choose(terms, meshes, lights, cam_centre, tensors, moving) -> TermChoice:
         pairs = [(i, j) for i in range(M) for j in range(M) if i != j and can_hide(eye, placed[i], placed[j])]
         return [i in concave or any(p[0] == i for p in pairs) for i in range(M)], pairs
 
-    primary, primary_meshes = False, None
+    primary, primary_meshes, crossing = False, None, []
     if geometry_moves:
         primary_meshes, pairs = hiders(cam_centre)
         primary = any(primary_meshes)
         reasons += [f"primary: mesh {i} is not convex, it can hide parts of itself" for i in concave]
         reasons += [f"primary: mesh {i} can hide mesh {j} in the view" for i, j in pairs]
-        if not primary:
+        if mesh_moves:  # a curve where two meshes meet moves with neither; the camera alone moves it like both
+            crossing = [(i, j) for i in range(M) for j in range(i + 1, M) if boxes_overlap(placed[i][1], placed[j][1])]
+            reasons += [f"primary: meshes {i} and {j} may pass through each other (their boxes overlap): "
+                        "their intersection curve is sampled" for i, j in crossing]
+        if not (primary or crossing):
             reasons.append("primary: off, only the constant background lies behind every silhouette "
                            "(the interior term is exact there)")
     else:
@@ -155,5 +171,5 @@ def choose(terms, meshes, lights, cam_centre, tensors, moving) -> TermChoice:
         shadow = any(shadow_meshes)
         if not shadow:
             reasons.append("shadow: off, no mesh can cast a shadow on another or on itself")
-    return TermChoice(primary, shadow, reasons, primary_meshes if primary else None,
-                      shadow_meshes if shadow else None)
+    return TermChoice(primary or bool(crossing), shadow, reasons,
+                      primary_meshes if primary else [False] * M, shadow_meshes if shadow else None, crossing)
