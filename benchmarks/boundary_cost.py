@@ -135,7 +135,7 @@ def main():
         systems = {c: Ours(sc, SPP, c) for c in CONFIGS}
         fns = {"forward": systems["interior"].forward, **{c: s.backward_only() for c, s in systems.items()}}
         t = interleaved_times(fns, repeat=5 if args.quick else 30)
-        chosen = torchigd.explain(sc.meshes, sc.cam, {"translation": torch.zeros(len(sc.meshes), 3)}, sc.lights)
+        chosen = torchigd.explain(sc.meshes, sc.cam, {"translation": torch.zeros(len(sc.meshes), 3)}, lights=sc.lights, wrt="translation")
         auto_total = (t["forward"] + t["auto"]) / (t["forward"] + t["interior"])
         edge_all, edge_auto = edge_work_ms(sc, "all"), edge_work_ms(sc, "auto")
         share = edge_auto * 1e-3 / (t["forward"] + t["interior"])

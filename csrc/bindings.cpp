@@ -1,6 +1,11 @@
 // pybind11 bindings: convert arrays to the C++ structs, release the GIL,
 // call the integrator. No rendering logic lives here. Inputs are validated
 // in Python (torchigd/_checks.py); the shape checks below only guard memory.
+//
+// Parameters cross as a dict of float64 arrays with a leading batch axis B:
+// R (B,M,3,3), t (B,M,3), albedo (B,M,3), light_vec (B,L,3), light_I (B,L,3),
+// cam_R (B,V,3,3), cam_t (B,V,3), intr (B,V,4), background (B,3); tangents
+// add a leading axis K, and gradients come back in the same layout.
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>
@@ -18,6 +23,7 @@ using namespace tigd;
 namespace {
 
 using DArray = py::array_t<double, py::array::c_style | py::array::forcecast>;
+using FArray = py::array_t<float, py::array::c_style | py::array::forcecast>;
 
 const double* data_of(const DArray& a, py::ssize_t size, const char* name) {
     if (a.size() != size)
@@ -26,48 +32,188 @@ const double* data_of(const DArray& a, py::ssize_t size, const char* name) {
     return a.data();
 }
 
-void copy_into(std::vector<double>& dst, const DArray& a, const char* name) {
-    const double* p = data_of(a, static_cast<py::ssize_t>(dst.size()), name);
-    std::copy(p, p + dst.size(), dst.begin());
+struct Layout {
+    int M, L, V;
+};
+
+// The leading count (B, or K*B for tangents) of a params dict, and its sizes.
+ssize_t leading(const py::dict& d, Layout& lay, int extra_axes) {
+    const DArray R = d["R"].cast<DArray>(), lv = d["light_vec"].cast<DArray>(), cR = d["cam_R"].cast<DArray>();
+    if (R.ndim() != 3 + extra_axes || cR.ndim() != 3 + extra_axes || lv.ndim() != 2 + extra_axes)
+        throw std::invalid_argument("params: arrays with the wrong number of axes");
+    ssize_t n = 1;
+    for (int a = 0; a < extra_axes; ++a) n *= R.shape(a);
+    lay = Layout{static_cast<int>(R.shape(extra_axes)), static_cast<int>(lv.shape(extra_axes)),
+                 static_cast<int>(cR.shape(extra_axes))};
+    return n;
 }
 
-ParamSet make_params(int meshes, int lights, const DArray& R, const DArray& t, const DArray& albedo,
-                     const DArray& light_pos, const DArray& light_I, const DArray& cam_R, const DArray& cam_t) {
-    if (lights > kMaxLights) throw std::invalid_argument("at most 64 lights are supported");
-    ParamSet p;
-    p.resize(meshes, lights);
-    copy_into(p.R, R, "R");
-    copy_into(p.t, t, "t");
-    copy_into(p.albedo, albedo, "albedo");
-    copy_into(p.light_pos, light_pos, "light_pos");
-    copy_into(p.light_I, light_I, "light_I");
-    std::copy_n(data_of(cam_R, 9, "cam_R"), 9, p.cam_R);
-    std::copy_n(data_of(cam_t, 3, "cam_t"), 3, p.cam_t);
-    return p;
-}
-
-py::dict params_to_dict(const ParamSet& p) {
-    auto arr = [](const double* d, std::vector<py::ssize_t> shape) {
-        py::array_t<double> a(shape);
-        std::copy_n(d, a.size(), a.mutable_data());
-        return a;
+std::vector<ParamSet> params_from(const py::dict& d, int extra_axes, const char* what) {
+    Layout lay;
+    const ssize_t n = leading(d, lay, extra_axes);
+    if (lay.L > kMaxLights) throw std::invalid_argument("at most 64 lights are supported");
+    std::vector<ParamSet> out(n);
+    auto fill = [&](const char* key, ssize_t per, auto&& dst) {
+        const DArray a = d[key].cast<DArray>();
+        const double* p = data_of(a, n * per, (std::string(what) + "['" + key + "']").c_str());
+        for (ssize_t i = 0; i < n; ++i) dst(out[i], p + i * per);
     };
-    const py::ssize_t M = p.num_meshes, L = p.num_lights;
-    py::dict out;
-    out["R"] = arr(p.R.data(), {M, 3, 3});
-    out["t"] = arr(p.t.data(), {M, 3});
-    out["albedo"] = arr(p.albedo.data(), {M, 3});
-    out["light_pos"] = arr(p.light_pos.data(), {L, 3});
-    out["light_I"] = arr(p.light_I.data(), {L, 3});
-    out["cam_R"] = arr(p.cam_R, {3, 3});
-    out["cam_t"] = arr(p.cam_t, {3});
+    for (ParamSet& p : out) p.resize(lay.M, lay.L, lay.V);
+    fill("R", 9 * lay.M, [&](ParamSet& p, const double* s) { std::copy_n(s, p.R.size(), p.R.begin()); });
+    fill("t", 3 * lay.M, [&](ParamSet& p, const double* s) { std::copy_n(s, p.t.size(), p.t.begin()); });
+    fill("albedo", 3 * lay.M, [&](ParamSet& p, const double* s) { std::copy_n(s, p.albedo.size(), p.albedo.begin()); });
+    fill("light_vec", 3 * lay.L,
+         [&](ParamSet& p, const double* s) { std::copy_n(s, p.light_vec.size(), p.light_vec.begin()); });
+    fill("light_I", 3 * lay.L, [&](ParamSet& p, const double* s) { std::copy_n(s, p.light_I.size(), p.light_I.begin()); });
+    fill("cam_R", 9 * lay.V, [&](ParamSet& p, const double* s) { std::copy_n(s, p.cam_R.size(), p.cam_R.begin()); });
+    fill("cam_t", 3 * lay.V, [&](ParamSet& p, const double* s) { std::copy_n(s, p.cam_t.size(), p.cam_t.begin()); });
+    fill("intr", 4 * lay.V, [&](ParamSet& p, const double* s) { std::copy_n(s, p.intr.size(), p.intr.begin()); });
+    fill("background", 3, [&](ParamSet& p, const double* s) { std::copy_n(s, 3, p.background); });
     return out;
 }
 
-py::array_t<double> to_image(const std::vector<double>& img, const Settings& s) {
-    py::array_t<double> a({s.intr.height, s.intr.width, 3});
-    std::copy(img.begin(), img.end(), a.mutable_data());
+py::dict params_to_dict(const std::vector<ParamSet>& ps) {
+    const ssize_t B = static_cast<ssize_t>(ps.size());
+    const ParamSet& f = ps.at(0);
+    const ssize_t M = f.num_meshes, L = f.num_lights, V = f.num_views;
+    auto arr = [&](std::vector<py::ssize_t> shape, auto&& src) {
+        py::array_t<double> a(shape);
+        const ssize_t per = a.size() / B;
+        for (ssize_t i = 0; i < B; ++i) std::copy_n(src(ps[i]), per, a.mutable_data() + i * per);
+        return a;
+    };
+    py::dict out;
+    out["R"] = arr({B, M, 3, 3}, [](const ParamSet& p) { return p.R.data(); });
+    out["t"] = arr({B, M, 3}, [](const ParamSet& p) { return p.t.data(); });
+    out["albedo"] = arr({B, M, 3}, [](const ParamSet& p) { return p.albedo.data(); });
+    out["light_vec"] = arr({B, L, 3}, [](const ParamSet& p) { return p.light_vec.data(); });
+    out["light_I"] = arr({B, L, 3}, [](const ParamSet& p) { return p.light_I.data(); });
+    out["cam_R"] = arr({B, V, 3, 3}, [](const ParamSet& p) { return p.cam_R.data(); });
+    out["cam_t"] = arr({B, V, 3}, [](const ParamSet& p) { return p.cam_t.data(); });
+    out["intr"] = arr({B, V, 4}, [](const ParamSet& p) { return p.intr.data(); });
+    out["background"] = arr({B, 3}, [](const ParamSet& p) { return p.background; });
+    return out;
+}
+
+// One mesh's appearance arrays, kept alive (and typed) for the calls that use them.
+struct Look {
+    py::object corner_uv, corner_normal, face_color, vertex_color, texture;  // None or arrays
+    bool nearest = false, grad_texture = false, grad_vertex_color = false;
+    MeshLook view() const {
+        MeshLook l;
+        auto f = [](const py::object& o) { return o.is_none() ? nullptr : o.cast<FArray>().data(); };
+        auto d = [](const py::object& o) { return o.is_none() ? nullptr : o.cast<DArray>().data(); };
+        l.corner_uv = f(corner_uv);
+        l.corner_normal = f(corner_normal);
+        l.face_color = f(face_color);
+        l.vertex_color = d(vertex_color);
+        l.texture = d(texture);
+        if (!texture.is_none()) {
+            const DArray t = texture.cast<DArray>();
+            l.tex_h = static_cast<int>(t.shape(0));
+            l.tex_w = static_cast<int>(t.shape(1));
+        }
+        l.nearest = nearest;
+        l.grad_texture = grad_texture && !texture.is_none();
+        l.grad_vertex_color = grad_vertex_color && !vertex_color.is_none();
+        return l;
+    }
+};
+
+// Checks the arrays' sizes against the meshes (memory safety only) and views them.
+Appearance appearance_of(const MeshList& meshes, const std::vector<Look>& looks) {
+    if (looks.size() != meshes.size()) throw std::invalid_argument("looks: one per mesh");
+    Appearance a;
+    for (size_t m = 0; m < meshes.size(); ++m) {
+        const Look& k = looks[m];
+        const int64_t F = meshes[m]->num_faces(), V = static_cast<int64_t>(meshes[m]->vertices().size() / 3);
+        auto check = [](const py::object& o, int64_t n, const char* name, bool is_float) {
+            if (o.is_none()) return;
+            const int64_t size = is_float ? o.cast<FArray>().size() : o.cast<DArray>().size();
+            if (size != n) throw std::invalid_argument(std::string(name) + ": wrong size");
+        };
+        check(k.corner_uv, F * 6, "corner_uv", true);
+        check(k.corner_normal, F * 9, "corner_normal", true);
+        check(k.face_color, F * 3, "face_color", true);
+        check(k.vertex_color, V * 3, "vertex_color", false);
+        if (!k.texture.is_none()) {
+            const DArray t = k.texture.cast<DArray>();
+            if (t.ndim() != 3 || t.shape(2) != 3 || t.shape(0) < 1 || t.shape(1) < 1)
+                throw std::invalid_argument("texture: (H, W, 3)");
+        }
+        a.mesh.push_back(k.view());
+    }
     return a;
+}
+
+// Tangents of the appearance arrays: per direction k a list (per mesh) of (texture or None, vertex colours or None).
+struct LookTangents {
+    std::vector<LookTangent> per_k;
+    std::vector<DArray> keep;  // owns the converted arrays
+    std::vector<const LookTangent*> pointers() const {
+        std::vector<const LookTangent*> out;
+        for (const LookTangent& t : per_k) out.push_back(&t);
+        return out;
+    }
+};
+
+LookTangents look_tangents_of(const py::object& obj, const MeshList& meshes, const Appearance& a, int K) {
+    LookTangents lt;
+    if (obj.is_none()) return lt;
+    const py::list ks = obj.cast<py::list>();
+    if (static_cast<int>(ks.size()) != K) throw std::invalid_argument("look tangents: one list per direction");
+    lt.per_k.resize(K);
+    for (int k = 0; k < K; ++k) {
+        const py::list per_mesh = ks[k].cast<py::list>();
+        if (per_mesh.size() != a.mesh.size()) throw std::invalid_argument("look tangents: one entry per mesh");
+        LookTangent& t = lt.per_k[k];
+        for (size_t m = 0; m < a.mesh.size(); ++m) {
+            const py::tuple pair = per_mesh[m].cast<py::tuple>();
+            auto take = [&](const py::object& o, int64_t n) -> const double* {
+                if (o.is_none()) return nullptr;
+                lt.keep.push_back(o.cast<DArray>());
+                if (lt.keep.back().size() != n) throw std::invalid_argument("look tangent: wrong size");
+                return lt.keep.back().data();
+            };
+            const MeshLook& l = a.mesh[m];
+            t.texture.push_back(take(pair[0], static_cast<int64_t>(l.tex_w) * l.tex_h * 3));
+            t.vertex_color.push_back(take(pair[1], static_cast<int64_t>(meshes[m]->vertices().size())));
+        }
+    }
+    return lt;
+}
+
+py::list appearance_grads(const AppearanceGrad& g, size_t meshes) {
+    py::list out;
+    for (size_t m = 0; m < meshes; ++m) {
+        py::object tex = py::none(), vc = py::none();
+        for (int kind = 0; kind < 2; ++kind) {
+            const std::vector<double>& src = g.target[2 * m + kind];
+            if (src.empty()) continue;
+            py::array_t<double> a(static_cast<py::ssize_t>(src.size()));
+            std::copy(src.begin(), src.end(), a.mutable_data());
+            (kind == 0 ? tex : vc) = a;
+        }
+        out.append(py::make_tuple(tex, vc));
+    }
+    return out;
+}
+
+AppearanceGrad appearance_buffers(const MeshList& meshes, const Appearance& a) {
+    AppearanceGrad g;
+    g.target.resize(2 * a.mesh.size());
+    for (size_t m = 0; m < a.mesh.size(); ++m) {
+        const MeshLook& l = a.mesh[m];
+        if (l.grad_texture && l.textured()) g.target[2 * m].assign(static_cast<size_t>(l.tex_w) * l.tex_h * 3, 0.0);
+        if (l.grad_vertex_color && !l.textured()) g.target[2 * m + 1].assign(meshes[m]->vertices().size(), 0.0);
+    }
+    return g;
+}
+
+bool wants_appearance_grad(const Appearance& a) {
+    for (const MeshLook& l : a.mesh)
+        if (l.grad_texture || l.grad_vertex_color) return true;
+    return false;
 }
 
 // Called by the waiting thread every 50 ms: Ctrl-C cancels the render.
@@ -87,9 +233,33 @@ auto run_released(F&& f) -> decltype(f(Poll())) {
     }
 }
 
+// The hits of trace(): per view, with the meshes they refer to.
 struct Records {
-    std::vector<HitRecord> recs;
+    MeshList meshes;
+    std::vector<std::vector<HitRecord>> views;
+    size_t size() const {
+        size_t n = 0;
+        for (const auto& v : views) n += v.size();
+        return n;
+    }
 };
+
+void check_meshes(const MeshList& meshes, const std::vector<ParamSet>& p) {
+    if (p.empty()) throw std::invalid_argument("params: an empty batch");
+    if (static_cast<size_t>(p[0].num_meshes) != meshes.size()) throw std::invalid_argument("params: mesh count mismatch");
+}
+
+void check_settings(const Settings& s, const std::vector<ParamSet>& p) {
+    if (s.pivots.size() != 3 * static_cast<size_t>(p[0].num_meshes)) throw std::invalid_argument("settings: one pivot per mesh");
+    if (s.light_kind.size() != static_cast<size_t>(p[0].num_lights)) throw std::invalid_argument("settings: one kind per light");
+    if (p[0].num_views < 1) throw std::invalid_argument("params: no view");
+}
+
+py::array image_array(const std::vector<double>& img, std::vector<py::ssize_t> shape) {
+    py::array_t<double> a(shape);
+    std::copy(img.begin(), img.end(), a.mutable_data());
+    return std::move(a);
+}
 
 }  // namespace
 
@@ -112,6 +282,12 @@ PYBIND11_MODULE(_tracer, m) {
                                "edges of the welded mesh with one or two faces")
         .def_property_readonly("num_welded_vertices", [](const MeshBVH& m) { return m.edges().point.size(); })
         .def_property_readonly("num_non_manifold_edges", [](const MeshBVH& m) { return m.edges().non_manifold; })
+        .def_property_readonly("welded_ids", [](const MeshBVH& m) {
+            const std::vector<uint32_t>& w = m.edges().weld;
+            py::array_t<int64_t> a(static_cast<py::ssize_t>(w.size()));
+            std::copy(w.begin(), w.end(), a.mutable_data());
+            return a;
+        }, "the welded vertex id of every vertex")
         .def_property_readonly("is_convex", [](const MeshBVH& m) { return m.edges().convex; },
                                "closed, connected and convex: cannot occlude or shadow itself")
         .def_property_readonly("is_planar", [](const MeshBVH& m) { return m.edges().planar; },
@@ -119,18 +295,45 @@ PYBIND11_MODULE(_tracer, m) {
     m.def("live_bvh_count", &MeshBVH::live_count, "mesh BVHs alive in the process");
     m.def("device_alive", &Device::alive, "whether the shared Embree device exists");
 
+    py::class_<Look>(m, "Look")
+        .def(py::init([](py::object corner_uv, py::object corner_normal, py::object face_color, py::object vertex_color,
+                         py::object texture, bool nearest, bool grad_texture, bool grad_vertex_color) {
+                 Look l;
+                 auto f = [](py::object o) { return o.is_none() ? o : py::object(FArray(o)); };
+                 auto d = [](py::object o) { return o.is_none() ? o : py::object(DArray(o)); };
+                 l.corner_uv = f(corner_uv);
+                 l.corner_normal = f(corner_normal);
+                 l.face_color = f(face_color);
+                 l.vertex_color = d(vertex_color);
+                 l.texture = d(texture);
+                 l.nearest = nearest;
+                 l.grad_texture = grad_texture;
+                 l.grad_vertex_color = grad_vertex_color;
+                 return l;
+             }),
+             py::arg("corner_uv") = py::none(), py::arg("corner_normal") = py::none(), py::arg("face_color") = py::none(),
+             py::arg("vertex_color") = py::none(), py::arg("texture") = py::none(), py::arg("nearest") = false,
+             py::arg("grad_texture") = false, py::arg("grad_vertex_color") = false);
+
     py::class_<Settings>(m, "Settings")
-        .def(py::init([](int width, int height, double fx, double fy, double cx, double cy, int filter, int spp,
-                         uint64_t seed, DArray background, DArray pivots, std::vector<double> mesh_size,
+        .def(py::init([](int width, int height, int filter, int spp, uint64_t seed, std::vector<bool> channels,
+                         std::vector<int> light_kinds, DArray pivots, std::vector<double> mesh_size,
                          double light_rmin_rel, double ray_eps_rel, double grazing_cos, int threads,
-                         bool primary_edges, bool shadow_edges, double edge_spp, std::vector<uint8_t> primary_meshes,
-                         std::vector<uint8_t> shadow_meshes, std::vector<int> intersection_pairs) {
+                         std::vector<uint8_t> mesh_grad, bool scene_grad, bool primary_edges, bool shadow_edges,
+                         double edge_spp, std::vector<uint8_t> primary_meshes, std::vector<uint8_t> shadow_meshes,
+                         std::vector<int> intersection_pairs) {
                  Settings s;
-                 s.intr = Intrinsics{width, height, fx, fy, cx, cy};
+                 s.width = width;
+                 s.height = height;
                  s.filter = Filter::make(filter);
                  s.spp = spp;
                  s.seed = seed;
-                 std::copy_n(data_of(background, 3, "background"), 3, s.background);
+                 if (channels.size() != 6) throw std::invalid_argument("channels: (rgb, mask, depth, normal, uv, ids)");
+                 s.channels = Channels::make(channels[0], channels[1], channels[2], channels[3], channels[4], channels[5]);
+                 for (int k : light_kinds) {
+                     if (k < 0 || k > 2) throw std::invalid_argument("light_kinds: 0 point, 1 directional, 2 ambient");
+                     s.light_kind.push_back(static_cast<LightKind>(k));
+                 }
                  s.pivots.assign(pivots.data(), pivots.data() + pivots.size());
                  s.light_rmin_rel = light_rmin_rel;
                  s.ray_eps_rel = ray_eps_rel;
@@ -139,10 +342,11 @@ PYBIND11_MODULE(_tracer, m) {
                  s.primary_edges = primary_edges;
                  s.shadow_edges = shadow_edges;
                  s.edge_spp = edge_spp;
+                 s.scene_grad = scene_grad;
                  const size_t M = s.pivots.size() / 3;
-                 if ((!primary_meshes.empty() && primary_meshes.size() != M) ||
-                     (!shadow_meshes.empty() && shadow_meshes.size() != M))
-                     throw std::invalid_argument("primary_meshes / shadow_meshes: one flag per mesh");
+                 for (const auto* mask : {&primary_meshes, &shadow_meshes, &mesh_grad})
+                     if (!mask->empty() && mask->size() != M)
+                         throw std::invalid_argument("primary_meshes / shadow_meshes / mesh_grad: one flag per mesh");
                  if (mesh_size.size() != M) throw std::invalid_argument("mesh_size: one value per mesh");
                  if (intersection_pairs.size() % 2) throw std::invalid_argument("intersection_pairs: pairs of mesh ids");
                  for (int i : intersection_pairs)
@@ -151,115 +355,168 @@ PYBIND11_MODULE(_tracer, m) {
                  s.intersection_pairs = std::move(intersection_pairs);
                  s.primary_meshes = std::move(primary_meshes);
                  s.shadow_meshes = std::move(shadow_meshes);
+                 s.mesh_grad = std::move(mesh_grad);
                  return s;
              }),
-             py::arg("width"), py::arg("height"), py::arg("fx"), py::arg("fy"), py::arg("cx"), py::arg("cy"),
-             py::arg("filter"), py::arg("spp"), py::arg("seed"), py::arg("background"), py::arg("pivots"),
-             py::arg("mesh_size"), py::arg("light_rmin_rel"), py::arg("ray_eps_rel"), py::arg("grazing_cos"),
-             py::arg("threads"), py::arg("primary_edges") = false, py::arg("shadow_edges") = false,
-             py::arg("edge_spp") = 4.0, py::arg("primary_meshes") = std::vector<uint8_t>{},
-             py::arg("shadow_meshes") = std::vector<uint8_t>{}, py::arg("intersection_pairs") = std::vector<int>{})
-        .def_property_readonly("band", [](const Settings& s) { return s.filter.band(); });
-
-    py::class_<ParamSet>(m, "ParamSet")
-        .def(py::init(&make_params), py::arg("meshes"), py::arg("lights"), py::arg("R"), py::arg("t"),
-             py::arg("albedo"), py::arg("light_pos"), py::arg("light_I"), py::arg("cam_R"), py::arg("cam_t"))
-        .def("as_dict", &params_to_dict);
+             py::arg("width"), py::arg("height"), py::arg("filter"), py::arg("spp"), py::arg("seed"),
+             py::arg("channels"), py::arg("light_kinds"), py::arg("pivots"), py::arg("mesh_size"),
+             py::arg("light_rmin_rel"), py::arg("ray_eps_rel"), py::arg("grazing_cos"), py::arg("threads"),
+             py::arg("mesh_grad") = std::vector<uint8_t>{}, py::arg("scene_grad") = true,
+             py::arg("primary_edges") = false, py::arg("shadow_edges") = false, py::arg("edge_spp") = 4.0,
+             py::arg("primary_meshes") = std::vector<uint8_t>{}, py::arg("shadow_meshes") = std::vector<uint8_t>{},
+             py::arg("intersection_pairs") = std::vector<int>{})
+        .def_property_readonly("band", [](const Settings& s) { return s.filter.band(); })
+        .def_property_readonly("channels", [](const Settings& s) { return s.channels.count; });
 
     py::class_<Records>(m, "Records")
-        .def("__len__", [](const Records& r) { return r.recs.size(); })
+        .def("__len__", &Records::size)
+        .def_property_readonly("views", [](const Records& r) { return r.views.size(); })
         .def_property_readonly("x_rest", [](const Records& r) {
-            py::array_t<double> a({static_cast<py::ssize_t>(r.recs.size()), py::ssize_t{3}});
-            for (size_t i = 0; i < r.recs.size(); ++i)
-                for (int k = 0; k < 3; ++k) a.mutable_data()[3 * i + k] = r.recs[i].x_rest[k];
+            py::array_t<double> a({static_cast<py::ssize_t>(r.size()), py::ssize_t{3}});
+            size_t i = 0;
+            for (const auto& v : r.views)
+                for (const HitRecord& h : v) {
+                    for (int k = 0; k < 3; ++k) a.mutable_data()[3 * i + k] = h.x_rest[k];
+                    ++i;
+                }
             return a;
         })
         .def_property_readonly("mesh", [](const Records& r) {
-            py::array_t<int32_t> a(static_cast<py::ssize_t>(r.recs.size()));
-            for (size_t i = 0; i < r.recs.size(); ++i) a.mutable_data()[i] = r.recs[i].mesh;
+            py::array_t<int32_t> a(static_cast<py::ssize_t>(r.size()));
+            size_t i = 0;
+            for (const auto& v : r.views)
+                for (const HitRecord& h : v) a.mutable_data()[i++] = h.mesh;
             return a;
-        });
-
-    auto check_mesh_count = [](const std::vector<std::shared_ptr<MeshBVH>>& meshes, const ParamSet& p) {
-        if (static_cast<int>(meshes.size()) != p.num_meshes) throw std::invalid_argument("params: mesh count mismatch");
-    };
-    auto check_image = [](const DArray& a, const Settings& s) {
-        return data_of(a, static_cast<py::ssize_t>(s.intr.width) * s.intr.height * 3, "grad_image");
-    };
+        })
+        .def_property_readonly("bytes", [](const Records& r) { return r.size() * sizeof(HitRecord); });
 
     py::class_<SampleCache, std::shared_ptr<SampleCache>>(m, "SampleCache")
         .def_property_readonly("bytes", &SampleCache::bytes);
 
     // cache_bytes > 0: also return a SampleCache of the hits (up to that many bytes) for the backward
-    // float32: the image comes back as float32 (accumulated in float64 all the same)
-    m.def("render_image", [=](std::vector<std::shared_ptr<MeshBVH>> meshes, const Settings& s, const ParamSet& p,
-                              size_t cache_bytes, bool float32) {
-        check_mesh_count(meshes, p);
-        std::shared_ptr<SampleCache> cache;
-        const std::vector<py::ssize_t> shape{s.intr.height, s.intr.width, 3};
+    // float32: the images come back as float32 (accumulated in float64 all the same)
+    m.def("render_image", [](MeshList meshes, const Settings& s, const py::dict& params, const std::vector<Look>& looks,
+                             size_t cache_bytes, bool float32) {
+        const std::vector<ParamSet> p = params_from(params, 1, "params");
+        check_meshes(meshes, p);
+        check_settings(s, p);
+        const Appearance a = appearance_of(meshes, looks);
+        const py::ssize_t B = static_cast<py::ssize_t>(p.size()), V = p[0].num_views;
+        const std::vector<py::ssize_t> shape{B, V, s.height, s.width, s.channels.count};
         py::array img = float32 ? py::array(py::array_t<float>(shape)) : py::array(py::array_t<double>(shape));
+        py::object ids = py::none();
         ImageOut out;
         if (float32) out.f32 = static_cast<float*>(img.mutable_data());
         else out.f64 = static_cast<double*>(img.mutable_data());
+        if (s.channels.ids) {
+            py::array_t<int32_t> id_arr(std::vector<py::ssize_t>{B, V, s.height, s.width, 2});
+            out.ids = id_arr.mutable_data();
+            ids = id_arr;
+        }
+        std::shared_ptr<SampleCache> cache;
         run_released([&](const Poll& poll) {
-            Integrator integrator(meshes, s, p);
-            if (cache_bytes > 0) cache = std::make_shared<SampleCache>(integrator.num_bands(), cache_bytes);
+            Integrator integrator(meshes, s, p, a);
+            if (cache_bytes > 0) cache = std::make_shared<SampleCache>(integrator.num_tasks(), cache_bytes);
             integrator.image(poll, cache.get(), out);
             return 0;
         });
-        return py::make_tuple(img, cache);
-    }, py::arg("meshes"), py::arg("settings"), py::arg("params"), py::arg("cache_bytes") = 0, py::arg("float32") = false);
-    m.def("render_tangent", [=](std::vector<std::shared_ptr<MeshBVH>> meshes, const Settings& s, const ParamSet& p,
-                                const ParamSet& d, std::shared_ptr<SampleCache> cache) {
-        check_mesh_count(meshes, p);
-        return to_image(
-            run_released([&](const Poll& poll) { return Integrator(meshes, s, p).tangent(d, poll, cache.get()); }), s);
-    }, py::arg("meshes"), py::arg("settings"), py::arg("params"), py::arg("direction"), py::arg("cache") = nullptr);
-    m.def("render_gradient", [=](std::vector<std::shared_ptr<MeshBVH>> meshes, const Settings& s, const ParamSet& p,
-                                 DArray grad_image, std::shared_ptr<SampleCache> cache) {
-        check_mesh_count(meshes, p);
-        const double* g = check_image(grad_image, s);
-        return params_to_dict(run_released(
-            [&](const Poll& poll) { return Integrator(meshes, s, p).gradient(g, poll, cache.get()); }));
-    }, py::arg("meshes"), py::arg("settings"), py::arg("params"), py::arg("grad_image"), py::arg("cache") = nullptr);
-    m.def("trace_records", [=](std::vector<std::shared_ptr<MeshBVH>> meshes, const Settings& s, const ParamSet& p) {
-        check_mesh_count(meshes, p);
+        return py::make_tuple(img, ids, cache);
+    }, py::arg("meshes"), py::arg("settings"), py::arg("params"), py::arg("looks"), py::arg("cache_bytes") = 0,
+       py::arg("float32") = false);
+
+    m.def("render_tangent", [](MeshList meshes, const Settings& s, const py::dict& params, const std::vector<Look>& looks,
+                               const py::dict& tangents, py::object look_tangents, std::shared_ptr<SampleCache> cache) {
+        const std::vector<ParamSet> p = params_from(params, 1, "params");
+        check_meshes(meshes, p);
+        check_settings(s, p);
+        const std::vector<ParamSet> d = params_from(tangents, 2, "tangents");
+        const int B = static_cast<int>(p.size());
+        if (d.size() % p.size()) throw std::invalid_argument("tangents: (K, B, ...) like params");
+        const int K = static_cast<int>(d.size() / p.size());
+        const Appearance a = appearance_of(meshes, looks);
+        const LookTangents lt = look_tangents_of(look_tangents, meshes, a, K);
+        const std::vector<double> img = run_released([&](const Poll& poll) {
+            return Integrator(meshes, s, p, a).tangent(d, lt.pointers(), K, poll, cache.get());
+        });
+        return image_array(img, {K, B, p[0].num_views, s.height, s.width, s.channels.count});
+    }, py::arg("meshes"), py::arg("settings"), py::arg("params"), py::arg("looks"), py::arg("tangents"),
+       py::arg("look_tangents") = py::none(), py::arg("cache") = nullptr);
+
+    m.def("render_gradient", [](MeshList meshes, const Settings& s, const py::dict& params, const std::vector<Look>& looks,
+                                DArray grad_image, std::shared_ptr<SampleCache> cache) {
+        const std::vector<ParamSet> p = params_from(params, 1, "params");
+        check_meshes(meshes, p);
+        check_settings(s, p);
+        const Appearance a = appearance_of(meshes, looks);
+        const double* g = data_of(grad_image, static_cast<py::ssize_t>(p.size()) * p[0].num_views * s.width * s.height *
+                                                  s.channels.count, "grad_image");
+        AppearanceGrad agrad = appearance_buffers(meshes, a);
+        const bool want = wants_appearance_grad(a);
+        const std::vector<ParamSet> grads = run_released([&](const Poll& poll) {
+            return Integrator(meshes, s, p, a).gradient(g, poll, cache.get(), want ? &agrad : nullptr);
+        });
+        return py::make_tuple(params_to_dict(grads), appearance_grads(agrad, meshes.size()));
+    }, py::arg("meshes"), py::arg("settings"), py::arg("params"), py::arg("looks"), py::arg("grad_image"),
+       py::arg("cache") = nullptr);
+
+    m.def("trace_records", [](MeshList meshes, const Settings& s, const py::dict& params, const std::vector<Look>& looks) {
+        const std::vector<ParamSet> p = params_from(params, 1, "params");
+        check_meshes(meshes, p);
+        check_settings(s, p);
+        if (p.size() != 1) throw std::invalid_argument("trace: one batch element");
+        const Appearance a = appearance_of(meshes, looks);
         Records r;
-        r.recs = run_released([&](const Poll& poll) { return Integrator(meshes, s, p).records(poll); });
+        r.meshes = meshes;
+        std::vector<std::vector<size_t>> band_start;
+        r.views = run_released([&](const Poll& poll) { return Integrator(meshes, s, p, a).records(poll, band_start); });
         return r;
     });
-    m.def("edge_counts", [=](std::vector<std::shared_ptr<MeshBVH>> meshes, const Settings& s, const ParamSet& p) {
-        check_mesh_count(meshes, p);
-        const EdgeCounts c = run_released([&](const Poll& poll) { return Integrator(meshes, s, p).edge_counts(poll); });
-        py::dict d;
-        d["primary_edges"] = c.primary_edges; d["primary_samples"] = c.primary_samples; d["primary_kept"] = c.primary_kept;
-        d["intersection_segments"] = c.intersection_segments; d["intersection_samples"] = c.intersection_samples;
-        d["intersection_kept"] = c.intersection_kept;
-        d["shadow_edges"] = c.shadow_edges; d["shadow_samples"] = c.shadow_samples; d["shadow_kept"] = c.shadow_kept;
-        return d;
+    m.def("edge_counts", [](MeshList meshes, const Settings& s, const py::dict& params, const std::vector<Look>& looks) {
+        const std::vector<ParamSet> p = params_from(params, 1, "params");
+        check_meshes(meshes, p);
+        check_settings(s, p);
+        const Appearance a = appearance_of(meshes, looks);
+        const std::vector<EdgeCounts> cs =
+            run_released([&](const Poll& poll) { return Integrator(meshes, s, p, a).edge_counts(poll); });
+        py::list out;
+        for (const EdgeCounts& c : cs) {
+            py::dict d;
+            d["primary_edges"] = c.primary_edges; d["primary_samples"] = c.primary_samples;
+            d["primary_kept"] = c.primary_kept;
+            d["intersection_segments"] = c.intersection_segments; d["intersection_samples"] = c.intersection_samples;
+            d["intersection_kept"] = c.intersection_kept;
+            d["shadow_edges"] = c.shadow_edges; d["shadow_samples"] = c.shadow_samples; d["shadow_kept"] = c.shadow_kept;
+            out.append(d);
+        }
+        return out;
     });
-    m.def("trace_rays_only", [=](std::vector<std::shared_ptr<MeshBVH>> meshes, const Settings& s, const ParamSet& p) {
-        check_mesh_count(meshes, p);
-        return run_released([&](const Poll& poll) { return Integrator(meshes, s, p).rays_only(poll); });
+    m.def("trace_rays_only", [](MeshList meshes, const Settings& s, const py::dict& params, const std::vector<Look>& looks) {
+        const std::vector<ParamSet> p = params_from(params, 1, "params");
+        check_meshes(meshes, p);
+        check_settings(s, p);
+        const Appearance a = appearance_of(meshes, looks);
+        return run_released([&](const Poll& poll) { return Integrator(meshes, s, p, a).rays_only(poll); });
     });
-    m.def("intersect", [](std::vector<std::shared_ptr<MeshBVH>> meshes, const ParamSet& p, DArray pivots,
-                          int threads, DArray origins, DArray directions) {
-        if (static_cast<int>(meshes.size()) != p.num_meshes) throw std::invalid_argument("params: mesh count mismatch");
+    m.def("intersect", [](MeshList meshes, const py::dict& params, DArray pivots, int threads, DArray origins,
+                          DArray directions) {
+        const std::vector<ParamSet> p = params_from(params, 1, "params");
+        check_meshes(meshes, p);
         const py::ssize_t n = origins.size() / 3;
         const double* o = data_of(origins, 3 * n, "origins");
         const double* d = data_of(directions, 3 * n, "directions");
-        const std::vector<double> piv(pivots.data(), pivots.data() + 3 * p.num_meshes);
-        data_of(pivots, 3 * p.num_meshes, "pivots");
+        const std::vector<double> piv(data_of(pivots, 3 * p[0].num_meshes, "pivots"),
+                                      pivots.data() + 3 * p[0].num_meshes);
         RayHits hits = run_released([&](const Poll& poll) {
-            TopLevel top(meshes, p, piv);
+            TopLevel top(meshes, p[0], piv);
             return intersect_rays(top, o, d, n, threads, poll);
         });
-        py::array_t<double> t(n);
+        py::array_t<double> t(n), bary({n, py::ssize_t{2}});
         py::array_t<int32_t> mesh(n), face(n);
         std::copy(hits.t.begin(), hits.t.end(), t.mutable_data());
+        std::copy(hits.bary.begin(), hits.bary.end(), bary.mutable_data());
         std::copy(hits.mesh.begin(), hits.mesh.end(), mesh.mutable_data());
         std::copy(hits.face.begin(), hits.face.end(), face.mutable_data());
-        return py::make_tuple(t, mesh, face);
+        return py::make_tuple(t, mesh, face, bary);
     });
     m.def("filter_profile", [](int kind, DArray s) {
         const Filter f = Filter::make(kind);
@@ -267,20 +524,49 @@ PYBIND11_MODULE(_tracer, m) {
         for (py::ssize_t i = 0; i < s.size(); ++i) f.eval(s.data()[i], w.mutable_data()[i], dw.mutable_data()[i]);
         return py::make_tuple(w, dw, f.radius);
     });
-    m.def("point_light_term", [](DArray x, DArray n, DArray light, double rmin) {
-        const LightTerm t = point_light_term(ParamSet::load_vec(data_of(x, 3, "x")), ParamSet::load_vec(data_of(n, 3, "n")),
-                                             ParamSet::load_vec(data_of(light, 3, "light")), rmin);
-        return py::make_tuple(t.g, std::vector<double>{t.dg_dx.x, t.dg_dx.y, t.dg_dx.z},
-                              std::vector<double>{t.dg_dn.x, t.dg_dn.y, t.dg_dn.z});
+    m.def("light_term", [](int kind, DArray x, DArray n, DArray vec, double rmin) {
+        if (kind < 0 || kind > 2) throw std::invalid_argument("kind: 0 point, 1 directional, 2 ambient");
+        const LightTerm t = light_term(static_cast<LightKind>(kind), ParamSet::load_vec(data_of(x, 3, "x")),
+                                       ParamSet::load_vec(data_of(n, 3, "n")), ParamSet::load_vec(data_of(vec, 3, "vec")),
+                                       rmin);
+        auto v = [](const Vec3& a) { return std::vector<double>{a.x, a.y, a.z}; };
+        return py::make_tuple(t.g, v(t.dg_dx), v(t.dg_dn), v(t.dg_dvec));
     });
-    m.def("shade_image", [](const Records& r, const Settings& s, const ParamSet& p) {
-        return to_image(run_released([&](const Poll& poll) { return shade_image(r.recs, s, p, poll); }), s);
+    m.def("shade_image", [](const Records& r, const Settings& s, const py::dict& params, const std::vector<Look>& looks) {
+        const std::vector<ParamSet> p = params_from(params, 1, "params");
+        check_meshes(r.meshes, p);
+        check_settings(s, p);
+        const Appearance a = appearance_of(r.meshes, looks);
+        const std::vector<double> img =
+            run_released([&](const Poll& poll) { return shade_image(r.meshes, r.views, s, p[0], a, poll); });
+        return image_array(img, {static_cast<py::ssize_t>(r.views.size()), s.height, s.width, s.channels.count});
     });
-    m.def("shade_tangent", [](const Records& r, const Settings& s, const ParamSet& p, const ParamSet& d) {
-        return to_image(run_released([&](const Poll& poll) { return shade_tangent(r.recs, s, p, d, poll); }), s);
+    m.def("shade_tangent", [](const Records& r, const Settings& s, const py::dict& params, const std::vector<Look>& looks,
+                              const py::dict& tangents, py::object look_tangents) {
+        const std::vector<ParamSet> p = params_from(params, 1, "params");
+        check_meshes(r.meshes, p);
+        check_settings(s, p);
+        const std::vector<ParamSet> d = params_from(tangents, 2, "tangents");
+        const int K = static_cast<int>(d.size());
+        const Appearance a = appearance_of(r.meshes, looks);
+        const LookTangents lt = look_tangents_of(look_tangents, r.meshes, a, K);
+        const std::vector<double> img = run_released(
+            [&](const Poll& poll) { return shade_tangent(r.meshes, r.views, s, p[0], a, d, lt.pointers(), K, poll); });
+        return image_array(img, {K, static_cast<py::ssize_t>(r.views.size()), s.height, s.width, s.channels.count});
     });
-    m.def("shade_gradient", [=](const Records& r, const Settings& s, const ParamSet& p, DArray grad_image) {
-        const double* g = check_image(grad_image, s);
-        return params_to_dict(run_released([&](const Poll& poll) { return shade_gradient(r.recs, s, p, g, poll); }));
+    m.def("shade_gradient", [](const Records& r, const Settings& s, const py::dict& params, const std::vector<Look>& looks,
+                               DArray grad_image) {
+        const std::vector<ParamSet> p = params_from(params, 1, "params");
+        check_meshes(r.meshes, p);
+        check_settings(s, p);
+        const Appearance a = appearance_of(r.meshes, looks);
+        const double* g = data_of(grad_image, static_cast<py::ssize_t>(r.views.size()) * s.width * s.height * s.channels.count,
+                                  "grad_image");
+        AppearanceGrad agrad = appearance_buffers(r.meshes, a);
+        const bool want = wants_appearance_grad(a);
+        const ParamSet grads = run_released([&](const Poll& poll) {
+            return shade_gradient(r.meshes, r.views, s, p[0], a, g, poll, want ? &agrad : nullptr);
+        });
+        return py::make_tuple(params_to_dict({grads}), appearance_grads(agrad, r.meshes.size()));
     });
 }

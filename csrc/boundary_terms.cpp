@@ -104,11 +104,8 @@ bool clip_to_rect(const double a[2], const double b[2], double lo, double hx, do
 // a, b in the candidate's own frame, wa, wb in the world) to z >= znear and to
 // the band the filter reaches, and sets its image end points and weight.
 // False when nothing of it is left.
-bool frame_in_image(const Settings& s, const ParamSet& p, const Vec3& wa, const Vec3& wb, double znear,
-                    Candidate& c) {
-    const Mat3 Rc = p.camera_R();
-    const Vec3 tc = p.camera_t();
-    const Vec3 xa = mul_t(Rc, wa - tc), xb = mul_t(Rc, wb - tc);
+bool frame_in_image(const SampleContext& ctx, const Vec3& wa, const Vec3& wb, double znear, Candidate& c) {
+    const Vec3 xa = mul_t(ctx.Rc, wa - ctx.tc), xb = mul_t(ctx.Rc, wb - ctx.tc);
     if (xa.z < znear && xb.z < znear) return false;
     const Vec3 ra = c.a, rb = c.b;  // clip the part behind the camera (every frame is affine to the world)
     double t0 = 0, t1 = 1;
@@ -119,10 +116,10 @@ bool frame_in_image(const Settings& s, const ParamSet& p, const Vec3& wa, const 
     const Vec3 ca = xa + t0 * (xb - xa), cb = xa + t1 * (xb - xa);
     c.za = ca.z;
     c.zb = cb.z;
-    const Intrinsics& k = s.intr;
+    const Intrinsics& k = ctx.intr;
     c.ua[0] = k.fx * ca.x / ca.z + k.cx; c.ua[1] = k.fy * ca.y / ca.z + k.cy;
     c.ub[0] = k.fx * cb.x / cb.z + k.cx; c.ub[1] = k.fy * cb.y / cb.z + k.cy;
-    const double r = s.filter.radius, lo = 0.5 - r, hx = s.intr.width - 0.5 + r, hy = s.intr.height - 0.5 + r;
+    const double r = ctx.s.filter.radius, lo = 0.5 - r, hx = k.width - 0.5 + r, hy = k.height - 0.5 + r;
     if (!clip_to_rect(c.ua, c.ub, lo, hx, hy, c.s0, c.s1)) return false;
     c.weight = (c.s1 - c.s0) * std::hypot(c.ub[0] - c.ua[0], c.ub[1] - c.ua[1]);
     return c.weight > 0 && std::isfinite(c.weight);
@@ -238,39 +235,41 @@ void stream_samples(int64_t n, int threads, const Poll& poll, Make&& make, Consu
     }
 }
 
-// G_c = sum_j grad_image[j, c] W_j(u, v)
-void gather(const Settings& s, const Footprint& fp, const double* grad_image, double G[3]) {
-    const int W = s.intr.width;
-    G[0] = G[1] = G[2] = 0;
-    for_each_tap(fp, 0, s.intr.height, W, [&](int row, int col, double w, double, double) {
-        const double* g = grad_image + 3 * (static_cast<size_t>(row) * W + col);
-        for (int c = 0; c < 3; ++c) G[c] += g[c] * w;
-    });
-}
-
 // A hit record for a point x (world) on face f of mesh m, its normal facing `eye`, with its light visibility.
-bool surface_record(const TopLevel& top, const Settings& s, const ParamSet& p, int m, uint32_t f, const Vec3& x,
-                    const Vec3& eye, HitRecord& rec) {
+bool surface_record(const TopLevel& top, const SampleContext& c, int m, uint32_t f, const Vec3& x, const Vec3& eye,
+                    HitRecord& rec) {
+    const Settings& s = c.s;
     Vec3 xr, n;
     top.mesh(m).surface(f, 1.0 / 3, 1.0 / 3, xr, n);
     const double len = length(n);
     if (!(len > 0)) return false;
     n = (1.0 / len) * n;
-    Vec3 nw = mul(p.mesh_R(m), n);
+    Vec3 nw = mul(c.p.mesh_R(m), n);
     if (dot(nw, eye - x) < 0) { n = -n; nw = -nw; }
-    rec.x_rest = to_rest(s, p, m, x);
+    rec.x_rest = to_rest(s, c.p, m, x);
     rec.n_rest = n;
     rec.mesh = m;
-    rec.visible = light_visibility(top, s, p, m, x, nw);
+    rec.face = f;
+    double b1, b2;
+    barycentrics(top.mesh(m), f, rec.x_rest, b1, b2);
+    rec.b1 = static_cast<float>(b1);
+    rec.b2 = static_cast<float>(b2);
+    rec.visible = light_visibility(top, s, c.p, c.look.of(m), rec, x, nw);
     return true;
 }
 
 // The geometry of a shadow-edge sample at the current pose (see the header).
+// The lit-side point y lies on the ray through the edge point e: from a
+// point light y = p + s d with d = e - p; from a directional light
+// y = e + s d with d its unit direction. Its velocity relative to the
+// receiver is the oblique projection P_d (along d, onto the receiver's
+// plane) of  e_coef * de + (the light's own motion) - dy_R.
 struct ShadowGeometry {
     bool ok = false;
     SampleEval rec;       // the receiver point
-    Vec3 e_w, d, n;       // occluder edge point, light-to-edge vector, receiver normal (world)
-    double s = 0, nd = 0; // y = p + s d on the receiver plane; nd = n.d
+    Vec3 e_w, d, n;       // occluder edge point, ray direction, receiver normal (world)
+    double s = 0, nd = 0; // ray parameter of y; nd = n.d
+    double e_coef = 1;    // how far y moves per unit motion of e (s for a point light, 1 for a directional one)
     Vec3 du_w, dv_w;      // rows of d(u, v) / d x_world at the receiver
     double t_img[2] = {0, 0};  // image tangent of the shadow edge per unit of the edge parameter
     double sign = 0;      // orients nu_lit (toward the shadow)
@@ -278,34 +277,56 @@ struct ShadowGeometry {
     Vec3 project_on_receiver(const Vec3& v) const { return v - (dot(n, v) / nd) * d; }  // along d
 };
 
-ShadowGeometry shadow_geometry(const ShadowEdgeSample& q, const Settings& s, const ParamSet& p) {
+ShadowGeometry shadow_geometry(const ShadowEdgeSample& q, const SampleContext& c) {
+    const Settings& s = c.s;
+    const ParamSet& p = c.p;
     ShadowGeometry g;
-    g.rec = evaluate_sample(q.receiver, s, p, true);
+    g.rec = evaluate_sample(q.receiver, c, true);
     if (!g.rec.valid) return g;
-    const Vec3 pl = p.light_p(q.light);
+    const LightKind kind = s.light_kind[q.light];
+    const Vec3 lv = p.light_v(q.light);
     g.e_w = to_world(s, p, q.occluder, q.e_rest);
-    g.d = g.e_w - pl;
     g.n = g.rec.nw;
+    if (kind == LightKind::Point) {
+        g.d = g.e_w - lv;
+        const double dd = dot(g.d, g.d);
+        if (!(dd > 0)) return g;
+        g.s = dot(g.rec.xw - lv, g.d) / dd;
+        g.e_coef = g.s;
+    } else {
+        const double len = length(lv);
+        if (!(len > 0)) return g;
+        g.d = (1.0 / len) * lv;
+        g.s = dot(g.rec.xw - g.e_w, g.d);
+        g.e_coef = 1.0;
+    }
     g.nd = dot(g.n, g.d);
-    const double dd = dot(g.d, g.d);
-    if (g.nd == 0 || !(dd > 0)) return g;
-    g.s = dot(g.rec.xw - pl, g.d) / dd;
-    const Mat3 Rc = p.camera_R(), Ro = p.mesh_R(q.occluder);
+    if (g.nd == 0) return g;
+    const Mat3 Ro = p.mesh_R(q.occluder);
     const Projection& pr = g.rec.proj;
-    g.du_w = mul(Rc, Vec3{pr.du[0], pr.du[1], pr.du[2]});
-    g.dv_w = mul(Rc, Vec3{pr.dv[0], pr.dv[1], pr.dv[2]});
-    const Vec3 t3 = g.s * g.project_on_receiver(mul(Ro, q.edge_rest));
-    const Vec3 m3 = g.s * g.project_on_receiver(mul(Ro, q.inward_rest));
+    g.du_w = mul(c.Rc, Vec3{pr.du[0], pr.du[1], pr.du[2]});
+    g.dv_w = mul(c.Rc, Vec3{pr.dv[0], pr.dv[1], pr.dv[2]});
+    const Vec3 t3 = g.e_coef * g.project_on_receiver(mul(Ro, q.edge_rest));
+    const Vec3 m3 = g.e_coef * g.project_on_receiver(mul(Ro, q.inward_rest));
     g.t_img[0] = dot(g.du_w, t3);
     g.t_img[1] = dot(g.dv_w, t3);
     const double cr = dot(g.du_w, m3) * g.t_img[1] - dot(g.dv_w, m3) * g.t_img[0];
     if (!(std::fabs(cr) > 0)) return g;
     g.sign = cr > 0 ? 1.0 : -1.0;
     const int R = q.receiver.mesh;
-    const double lt = point_light_term(g.rec.xw, g.rec.nw, pl, s.light_rmin(R)).g;
-    for (int c = 0; c < 3; ++c) g.dL[c] = p.albedo[3 * R + c] * kInvPi * p.light_I[3 * q.light + c] * lt;
+    const double lt = light_term(kind, g.rec.xw, g.rec.ns_w, lv, s.light_rmin(R)).g;
+    for (int ch = 0; ch < 3; ++ch)
+        g.dL[ch] = albedo_of(c, R, ch) * g.rec.base[ch] * p.light_I[3 * q.light + ch] * lt;
     g.ok = lt > 0;
     return g;
+}
+
+// How the shadow edge moves with the light: for a point light (1 - s) times
+// the light's velocity, for a directional one s times the turn of its unit direction.
+Vec3 light_shift(const ShadowGeometry& g, LightKind kind, const Vec3& light_vec, const Vec3& dvec) {
+    if (kind == LightKind::Point) return (1 - g.s) * dvec;
+    const double len = length(light_vec);
+    return (g.s / len) * (dvec - dot(dvec, g.d) * g.d);
 }
 
 // The geometry of an intersection sample at the current pose: the curve's
@@ -318,44 +339,52 @@ struct IntersectionGeometry {
     double kappa[2] = {0, 0};
 };
 
-IntersectionGeometry intersection_geometry(const IntersectionSample& q, const Settings& s, const ParamSet& p) {
+IntersectionGeometry intersection_geometry(const IntersectionSample& q, const SampleContext& c) {
     IntersectionGeometry g;
     for (int k = 0; k < 2; ++k) {
-        g.e[k] = evaluate_sample(q.side[k], s, p, true);
+        g.e[k] = evaluate_sample(q.side[k], c, true);
         if (!g.e[k].valid) return g;
     }
     const Projection& pr = g.e[0].proj;
     g.phi = Vec3{q.nu[0] * pr.du[0] + q.nu[1] * pr.dv[0], q.nu[0] * pr.du[1] + q.nu[1] * pr.dv[1],
                  q.nu[0] * pr.du[2] + q.nu[1] * pr.dv[2]};
     const Vec3 &na = g.e[0].nc, &nb = g.e[1].nc;
-    const double c = dot(na, nb), det = 1 - c * c;
+    const double cs = dot(na, nb), det = 1 - cs * cs;
     if (!(det > 1e-12)) return g;  // the surfaces touch tangentially: no curve to speak of
     const double pa = dot(g.phi, na), pb = dot(g.phi, nb);
-    g.kappa[0] = (pa - c * pb) / det;
-    g.kappa[1] = (pb - c * pa) / det;
+    g.kappa[0] = (pa - cs * pb) / det;
+    g.kappa[1] = (pb - cs * pa) / det;
     g.ok = true;
     return g;
 }
+
+// Whether a sample's value differs from the background in any channel (else it contributes nothing).
+bool differs_from_background(const SampleEval& e, const SampleContext& c) {
+    for (int ch = 0; ch < c.s.channels.count; ++ch)
+        if (e.value[ch] != c.background(ch)) return true;
+    return false;
+}
 }  // namespace
 
-BoundaryTerms::BoundaryTerms(const TopLevel& top, const Settings& s, const ParamSet& p, const Poll& poll)
-    : top_(top), s_(s), p_(p), poll_(poll), primary_(new EdgePlan), intersection_(new EdgePlan), shadow_(new EdgePlan) {
-    if (s.edge_spp <= 0) return;
-    if (s.primary_edges) plan_primary();
-    if (!s.intersection_pairs.empty()) plan_intersections();
-    if (s.shadow_edges && p.num_lights > 0) plan_shadows();
+BoundaryTerms::BoundaryTerms(const TopLevel& top, const SampleContext& context, const Poll& poll)
+    : top_(top), c_(context), s_(context.s), p_(context.p), poll_(poll), primary_(new EdgePlan),
+      intersection_(new EdgePlan) {
+    for (int l = 0; l < p_.num_lights; ++l) shadow_.emplace_back(new EdgePlan);
+    if (s_.edge_spp <= 0) return;
+    if (s_.primary_edges) plan_primary();
+    if (!s_.intersection_pairs.empty()) plan_intersections();
+    if (s_.shadow_edges && s_.channels.rgb == 0) plan_shadows();
 }
 
 BoundaryTerms::~BoundaryTerms() = default;
 
 void BoundaryTerms::plan_primary() {
-    const Vec3 tc = p_.camera_t();
     std::vector<Candidate> cands;
     std::vector<std::array<Vec3, 2>> ends;
     for (int m = 0; m < top_.num_meshes(); ++m) {
         if (!Settings::selected(s_.primary_meshes, m)) continue;
         const MeshEdges& E = top_.mesh(m).edges();
-        const Vec3 eye = to_rest(s_, p_, m, tc);
+        const Vec3 eye = to_rest(s_, p_, m, c_.tc);
         for (int64_t e = 0; e < E.size_edges(); ++e) {
             Candidate c;
             if (!is_contour_from_point(E, e, eye, c.inside)) continue;
@@ -364,7 +393,7 @@ void BoundaryTerms::plan_primary() {
             c.a = E.end(e, 0);
             c.b = E.end(e, 1);
             const Vec3 wa = to_world(s_, p_, m, c.a), wb = to_world(s_, p_, m, c.b);
-            if (!frame_in_image(s_, p_, wa, wb, s_.ray_eps(m), c)) continue;
+            if (!frame_in_image(c_, wa, wb, s_.ray_eps(m), c)) continue;
             cands.push_back(c);
             ends.push_back({wa, wb});
         }
@@ -377,15 +406,15 @@ void BoundaryTerms::plan_primary() {
 
 bool BoundaryTerms::make_primary(int64_t k, PrimaryEdgeSample& out) const {
     const TopLevel& top = top_;
-    const Mat3 Rc = p_.camera_R();
-    const Vec3 tc = p_.camera_t();
+    const Mat3& Rc = c_.Rc;
+    const Vec3& tc = c_.tc;
     double local;
     const Candidate& c = primary_->cands[primary_->strata.locate(k, primary_->key, local)];
     const MeshEdges& E = top.mesh(c.mesh).edges();
     const double lam = image_point(c, local, out.u, out.v);
     const Vec3 x = c.a + lam * (c.b - c.a);
     const Vec3 xw = to_world(s_, p_, c.mesh, x), xc = mul_t(Rc, xw - tc);
-    const Projection pr = project(s_.intr, xc, Vec3{}, s_.grazing_cos);
+    const Projection pr = project(c_.intr, xc, Vec3{}, s_.grazing_cos);
     if (!pr.valid) return false;
     // outward normal: away from the image direction toward the covered side (the opposite vertex)
     const Vec3 x3c = mul_t(Rc, to_world(s_, p_, c.mesh, E.opposite_point(c.edge, c.inside)) - tc) - xc;
@@ -399,19 +428,16 @@ bool BoundaryTerms::make_primary(int64_t k, PrimaryEdgeSample& out) const {
     const SkipFaces own = edge_faces(E, c.mesh, c.edge);
     const double gap = depth_gap(tc, xw, length(E.end(c.edge, 1) - E.end(c.edge, 0)));
     if (hidden(top, tc, xw, gap, own)) return false;  // the edge point is hidden
-    const double world_per_px = xc.z / std::min(s_.intr.fx, s_.intr.fy);
+    const double world_per_px = xc.z / std::min(c_.intr.fx, c_.intr.fy);
     const double outside = std::max(kOutsidePx, kOutsideShadowOffsets * s_.shadow_offset(xw) / world_per_px);
-    const Vec3 dir = mul(Rc, camera_ray_dir(s_.intr, out.u + outside * out.nu[0], out.v + outside * out.nu[1]));
+    const Vec3 dir = mul(Rc, camera_ray_dir(c_.intr, out.u + outside * out.nu[0], out.v + outside * out.nu[1]));
     const SingleHit h = first_hit_except(top, tc, dir, xc.z + gap, INFINITY, own);
-    if (!h.hit) return false;  // background behind: L_B - b = 0
+    if (!h.hit) return false;  // background behind: A_B - b = 0
     Vec3 xwB, nwB;
     if (!make_hit_record(top, s_, p_, h.mesh, h.face, h.b1, h.b2, dir, out.back, xwB, nwB)) return false;
-    out.back.visible = light_visibility(top, s_, p_, out.back.mesh, xwB, nwB);
-    const SampleEval eB = evaluate_sample(out.back, s_, p_, true);
-    if (!eB.valid) return false;
-    bool contributes = false;
-    for (int ch = 0; ch < 3; ++ch) contributes |= eB.L[ch] != s_.background[ch];
-    if (!contributes) return false;
+    out.back.visible = light_visibility(top, s_, p_, c_.look.of(out.back.mesh), out.back, xwB, nwB);
+    const SampleEval eB = evaluate_sample(out.back, c_, true);
+    if (!eB.valid || !differs_from_background(eB, c_)) return false;
     out.front.x_rest = x;
     out.front.n_rest = Vec3{};
     out.front.mesh = c.mesh;
@@ -429,7 +455,7 @@ void BoundaryTerms::plan_intersections() {
         c.a = segs[i].a;
         c.b = segs[i].b;
         const double znear = std::min(s_.ray_eps(segs[i].mesh[0]), s_.ray_eps(segs[i].mesh[1]));
-        if (frame_in_image(s_, p_, segs[i].a, segs[i].b, znear, c)) cands.push_back(c);
+        if (frame_in_image(c_, segs[i].a, segs[i].b, znear, c)) cands.push_back(c);
     }
     double length = 0;
     for (const Candidate& c : cands) length += c.weight;
@@ -438,8 +464,8 @@ void BoundaryTerms::plan_intersections() {
 }
 
 bool BoundaryTerms::make_intersection(int64_t k, IntersectionSample& out) const {
-    const Mat3 Rc = p_.camera_R();
-    const Vec3 tc = p_.camera_t();
+    const Mat3& Rc = c_.Rc;
+    const Vec3& tc = c_.tc;
     double local;
     const Candidate& c = intersection_->cands[intersection_->strata.locate(k, intersection_->key, local)];
     const IntersectionSegment& seg = intersection_->segments[c.edge];
@@ -464,7 +490,7 @@ bool BoundaryTerms::make_intersection(int64_t k, IntersectionSample& out) const 
     if (!(tl > 0)) return false;
     const double nu0[2] = {-ty / tl, tx / tl};
     auto depth_on = [&](int i, double sgn, double off) {  // ray parameter to surface i through u + sgn off nu0
-        const Vec3 r = camera_ray_dir(s_.intr, out.u + sgn * off * nu0[0], out.v + sgn * off * nu0[1]);
+        const Vec3 r = camera_ray_dir(c_.intr, out.u + sgn * off * nu0[0], out.v + sgn * off * nu0[1]);
         return dot(nc[i], qc) / dot(nc[i], r);
     };
     const bool a_plus = depth_on(0, 1, kOutsidePx) < depth_on(1, 1, kOutsidePx);
@@ -473,7 +499,6 @@ bool BoundaryTerms::make_intersection(int64_t k, IntersectionSample& out) const 
     const double sgn = a_plus ? -1.0 : 1.0;  // nu points out of A's side
     out.nu[0] = sgn * nu0[0];
     out.nu[1] = sgn * nu0[1];
-    bool contributes = false;
     // Each surface's value just on its visible side of the curve: a point in
     // its plane, off the curve toward the camera's side of the other plane, far
     // enough that its shadow ray (offset along its normal) starts outside the other mesh.
@@ -483,15 +508,16 @@ bool BoundaryTerms::make_intersection(int64_t k, IntersectionSample& out) const 
     if (!(sin_angle > 1e-6)) return false;
     const double eps = s_.shadow_offset(q);
     const double off = std::min(kSideOffsets * eps / std::max(sin_angle, 0.1), 0.25 * feature);
+    bool contributes = false;
     for (int i = 0; i < 2; ++i) {
         const Vec3& other = nw[1 - i];
         Vec3 m = cross(tangent, nw[i]);  // in plane i, across the curve
         if (dot(m, other) * dot(other, tc - q) < 0) m = -m;
         const Vec3 x = q + (off / length(m)) * m;
-        if (!surface_record(top_, s_, p_, seg.mesh[i], seg.face[i], x, tc, out.side[i])) return false;
-        const SampleEval e = evaluate_sample(out.side[i], s_, p_, true);
+        if (!surface_record(top_, c_, seg.mesh[i], seg.face[i], x, tc, out.side[i])) return false;
+        const SampleEval e = evaluate_sample(out.side[i], c_, true);
         if (!e.valid) return false;
-        for (int ch = 0; ch < 3; ++ch) contributes |= e.L[ch] != s_.background[ch];
+        contributes |= differs_from_background(e, c_);
     }
     out.weight = intersection_->weight;
     return contributes;
@@ -499,52 +525,62 @@ bool BoundaryTerms::make_intersection(int64_t k, IntersectionSample& out) const 
 
 void BoundaryTerms::plan_shadows() {
     const TopLevel& top = top_;
-    const Vec3 tc = p_.camera_t();
-    std::vector<Candidate> cands;
-    std::vector<std::array<Vec3, 2>> ends;
-    double budget = 0;  // rough image length of the shadow edges: the occluder's edges seen from the camera
     for (int l = 0; l < p_.num_lights; ++l) {
-        const Vec3 pl = p_.light_p(l);
+        const LightKind kind = s_.light_kind[l];
+        if (kind == LightKind::Ambient) continue;  // no shadows
+        const Vec3 lv = p_.light_v(l);
+        std::vector<Candidate> cands;
+        std::vector<std::array<Vec3, 2>> ends;
+        double budget = 0;  // rough image length of the shadow edges: the occluder's edges seen from the camera
         for (int m = 0; m < top.num_meshes(); ++m) {
             if (!Settings::selected(s_.shadow_meshes, m)) continue;
             const MeshEdges& E = top.mesh(m).edges();
-            const Vec3 eye = to_rest(s_, p_, m, pl);
+            const Mat3 R = p_.mesh_R(m);
+            const Vec3 eye = to_rest(s_, p_, m, lv), along = mul_t(R, lv);  // the light in the rest frame
             for (int64_t e = 0; e < E.size_edges(); ++e) {
                 Candidate c;
-                if (!is_contour_from_point(E, e, eye, c.inside)) continue;
+                const bool contour = kind == LightKind::Point ? is_contour_from_point(E, e, eye, c.inside)
+                                                              : is_contour_from_direction(E, e, along, c.inside);
+                if (!contour) continue;
                 c.mesh = m;
                 c.light = l;
                 c.edge = e;
                 c.a = E.end(e, 0);
                 c.b = E.end(e, 1);
-                const Vec3 mid = 0.5 * (c.a + c.b), to_mid = mid - eye, ab = c.b - c.a;
-                const double dist = length(to_mid);
-                if (!(dist > 0)) continue;
-                const Vec3 perp = ab - (dot(ab, to_mid) / (dist * dist)) * to_mid;
+                const Vec3 mid = 0.5 * (c.a + c.b), ab = c.b - c.a;
+                const Vec3 ray = kind == LightKind::Point ? mid - eye : along;  // from the light through the edge
+                const double rl = length(ray);
+                if (!(rl > 0)) continue;
+                const Vec3 perp = ab - (dot(ab, ray) / (rl * rl)) * ray;
                 const double lp = length(perp);
-                c.weight = lp / dist;
+                // samples in proportion to the angle the edge subtends at a point light,
+                // to its width across the rays of a directional one
+                c.weight = kind == LightKind::Point ? lp / rl : lp;
                 if (!(c.weight > 0) || !std::isfinite(c.weight)) continue;
-                const double cam_dist = std::max(length(to_world(s_, p_, m, mid) - tc), s_.ray_eps(m));
-                budget += lp * s_.intr.fx / cam_dist;
+                const double cam_dist = std::max(length(to_world(s_, p_, m, mid) - c_.tc), s_.ray_eps(m));
+                budget += lp * c_.intr.fx / cam_dist;
                 cands.push_back(c);
                 ends.push_back({to_world(s_, p_, m, c.a), to_world(s_, p_, m, c.b)});
             }
         }
+        drop_coincident(cands, ends);
+        shadow_[l]->stratify(std::move(cands), kShadowOversampling * s_.edge_spp * budget,
+                             mix64(s_.seed ^ kShadowStream ^ mix64(static_cast<uint64_t>(l))));
     }
-    drop_coincident(cands, ends);
-    shadow_->stratify(std::move(cands), kShadowOversampling * s_.edge_spp * budget, mix64(s_.seed ^ kShadowStream));
 }
 
-bool BoundaryTerms::make_shadow(int64_t k, ShadowEdgeSample& out) const {
+bool BoundaryTerms::make_shadow(int light, int64_t k, ShadowEdgeSample& out) const {
     const TopLevel& top = top_;
-    const Vec3 tc = p_.camera_t();
-    const Strata& strata = shadow_->strata;
+    const Vec3& tc = c_.tc;
+    const EdgePlan& plan = *shadow_[light];
+    const Strata& strata = plan.strata;
     const int64_t n = strata.count;
     double lam;
-    const Candidate& c = shadow_->cands[strata.locate(k, shadow_->key, lam)];
+    const Candidate& c = plan.cands[strata.locate(k, plan.key, lam)];
     const MeshEdges& E = top.mesh(c.mesh).edges();
-    const Vec3 pl = p_.light_p(c.light);
-    out.light = c.light;
+    const LightKind kind = s_.light_kind[light];
+    const Vec3 lv = p_.light_v(light);
+    out.light = light;
     out.occluder = c.mesh;
     out.e_rest = c.a + lam * (c.b - c.a);
     out.edge_rest = c.b - c.a;
@@ -553,33 +589,50 @@ bool BoundaryTerms::make_shadow(int64_t k, ShadowEdgeSample& out) const {
     const SkipFaces own = edge_faces(E, c.mesh, c.edge);
     const double feature = length(out.edge_rest);
     const Vec3 ew = to_world(s_, p_, c.mesh, out.e_rest);
-    if (hidden(top, pl, ew, depth_gap(pl, ew, feature), own)) return false;  // the edge is itself in shadow
-    const Vec3 to_e = ew - pl;
-    const double dist = length(to_e);
+    // the ray from the light to the edge point, and where it starts
+    const double dl = length(lv);
+    if (kind == LightKind::Directional && !(dl > 0)) return false;
+    const Vec3 ray = kind == LightKind::Point ? ew - lv : (1.0 / dl) * lv;
+    const double dist = length(ray);
+    if (!(dist > 0)) return false;
+    if (kind == LightKind::Point) {
+        if (hidden(top, lv, ew, depth_gap(lv, ew, feature), own)) return false;  // the edge is itself in shadow
+    } else if (first_hit_except(top, ew, -ray, depth_gap(ew, ew, feature), INFINITY, own).hit) {
+        return false;
+    }
     // Pass just outside the occluder: offset normal to the plane of the light
     // and the edge (the shadow boundary's plane), away from the covered side.
     const Mat3 Ro = p_.mesh_R(c.mesh);
-    Vec3 side = cross((1.0 / dist) * to_e, mul(Ro, out.edge_rest));
+    Vec3 side = cross((1.0 / dist) * ray, mul(Ro, out.edge_rest));
     const double sl = length(side);
     if (!(sl > 0)) return false;
     side = (1.0 / sl) * side;
     const double inward = dot(side, mul(Ro, out.inward_rest));
     if (inward == 0) return false;
-    const double offset = kOutsideEdge * feature + kFloatGap * (max_abs(ew) + dist);
-    const Vec3 dir = to_e - ((inward > 0 ? 1.0 : -1.0) * offset) * side;
-    const SingleHit h = first_hit_except(top, pl, dir, 1 + depth_gap(pl, ew, feature) / dist, INFINITY, own);
+    const double toward = inward > 0 ? 1.0 : -1.0;
+    const double offset = kOutsideEdge * feature + kFloatGap * (max_abs(ew) + (kind == LightKind::Point ? dist : 0.0));
+    const double gap = depth_gap(kind == LightKind::Point ? lv : ew, ew, feature);
+    SingleHit h;
+    Vec3 origin, dir;
+    if (kind == LightKind::Point) {
+        origin = lv;
+        dir = ray - (toward * offset) * side;
+        h = first_hit_except(top, origin, dir, 1 + gap / dist, INFINITY, own);
+    } else {
+        origin = ew - (toward * offset) * side;
+        dir = ray;
+        h = first_hit_except(top, origin, dir, gap, INFINITY, own);
+    }
     if (!h.hit) return false;
-    const Vec3 y_approx = pl + h.t * dir;
+    const Vec3 y_approx = origin + h.t * dir;
     Vec3 xw, nw;
     if (!make_hit_record(top, s_, p_, h.mesh, h.face, h.b1, h.b2, y_approx - tc, out.receiver, xw, nw))
         return false;
-    if (!(point_light_term(xw, nw, pl, s_.light_rmin(out.receiver.mesh)).g > 0))
-        return false;  // light and camera on opposite sides of the receiver
-    const ShadowGeometry g = shadow_geometry(out, s_, p_);
-    if (!g.ok) return false;
+    const ShadowGeometry g = shadow_geometry(out, c_);
+    if (!g.ok) return false;  // the light and the camera on opposite sides of the receiver
     const Projection& pr = g.rec.proj;
     const double r = s_.filter.radius;  // beyond the filter's reach of the image: no pixel sees it
-    if (!(pr.u > 0.5 - r && pr.u < s_.intr.width - 0.5 + r && pr.v > 0.5 - r && pr.v < s_.intr.height - 0.5 + r))
+    if (!(pr.u > 0.5 - r && pr.u < s_.width - 0.5 + r && pr.v > 0.5 - r && pr.v < s_.height - 0.5 + r))
         return false;
     SkipFaces receiver;
     receiver.mesh[0] = static_cast<int>(h.mesh);
@@ -587,10 +640,11 @@ bool BoundaryTerms::make_shadow(int64_t k, ShadowEdgeSample& out) const {
     if (hidden(top, tc, xw, depth_gap(tc, xw, feature), receiver)) return false;  // the lit side must be visible
     // and so must the shadowed side: a shadow hidden behind its own occluder (a
     // light beside the camera) is no boundary in the image, the occlusion term covers it
-    const Vec3 dir_in = to_e + ((inward > 0 ? 1.0 : -1.0) * offset) * side;
-    const double t_in = dot(nw, xw - pl) / dot(nw, dir_in);
+    const Vec3 origin_in = kind == LightKind::Point ? lv : ew + (toward * offset) * side;
+    const Vec3 dir_in = kind == LightKind::Point ? ray + (toward * offset) * side : ray;
+    const double t_in = dot(nw, xw - origin_in) / dot(nw, dir_in);
     if (!(t_in > 0) || !std::isfinite(t_in)) return false;
-    const Vec3 y_in = pl + t_in * dir_in;
+    const Vec3 y_in = origin_in + t_in * dir_in;
     return !hidden(top, tc, y_in, depth_gap(tc, y_in, feature), receiver);
 }
 
@@ -610,9 +664,10 @@ void BoundaryTerms::for_each_intersection(Consume&& consume) const {
 
 template <class Consume>
 void BoundaryTerms::for_each_shadow(Consume&& consume) const {
-    stream_samples<ShadowEdgeSample>(
-        shadow_->strata.count, s_.threads, poll_, [&](int64_t k, ShadowEdgeSample& out) { return make_shadow(k, out); },
-        consume);
+    for (int l = 0; l < static_cast<int>(shadow_.size()); ++l)
+        stream_samples<ShadowEdgeSample>(
+            shadow_[l]->strata.count, s_.threads, poll_,
+            [&](int64_t k, ShadowEdgeSample& out) { return make_shadow(l, k, out); }, consume);
 }
 
 EdgeCounts BoundaryTerms::counts() const {
@@ -621,8 +676,10 @@ EdgeCounts BoundaryTerms::counts() const {
     c.primary_samples = primary_->strata.count;
     c.intersection_segments = static_cast<int64_t>(intersection_->segments.size());
     c.intersection_samples = intersection_->strata.count;
-    c.shadow_edges = static_cast<int64_t>(shadow_->cands.size());
-    c.shadow_samples = shadow_->strata.count;
+    for (const auto& plan : shadow_) {
+        c.shadow_edges += static_cast<int64_t>(plan->cands.size());
+        c.shadow_samples += plan->strata.count;
+    }
     for_each_primary([&](const PrimaryEdgeSample&) { ++c.primary_kept; });
     for_each_intersection([&](const IntersectionSample&) { ++c.intersection_kept; });
     for_each_shadow([&](const ShadowEdgeSample&) { ++c.shadow_kept; });
@@ -631,92 +688,98 @@ EdgeCounts BoundaryTerms::counts() const {
 
 void BoundaryTerms::add_gradient(const double* grad_image, ParamSet& out) const {
     // Accumulated serially in sample order: deterministic, and cheap next to the tracing.
+    const int C = s_.channels.count, W = s_.width, H = s_.height, v = c_.view;
     for_each_primary([&](const PrimaryEdgeSample& q) {
-        const SampleEval eF = evaluate_sample(q.front, s_, p_, true), eB = evaluate_sample(q.back, s_, p_, true);
+        const SampleEval eF = evaluate_sample(q.front, c_, true), eB = evaluate_sample(q.back, c_, true);
         if (!eF.valid || !eB.valid) return;
-        double G[3];
-        gather(s_, Footprint(s_.filter, q.u, q.v), grad_image, G);
+        const Gathered g = gather(Footprint(s_.filter, q.u, q.v), grad_image, W, H, C, false);
         double f = 0;
-        for (int c = 0; c < 3; ++c) f -= q.weight * G[c] * (eB.L[c] - s_.background[c]);
+        for (int ch = 0; ch < C; ++ch) f -= q.weight * g.G[ch] * (eB.value[ch] - c_.background(ch));
         if (f == 0) return;
         const double fu = f * q.nu[0], fv = f * q.nu[1];
         const Projection &pf = eF.proj, &pb = eB.proj;
         const Vec3 dF{fu * pf.du[0], fv * pf.dv[1], fu * pf.du[2] + fv * pf.dv[2]};
         const Vec3 dB{-fu * pb.du[0], -fv * pb.dv[1], -(fu * pb.du[2] + fv * pb.dv[2])};
-        add_point_gradient(p_, q.front.mesh, eF.y, eF.xw, Vec3{}, dF, out);
-        add_point_gradient(p_, q.back.mesh, eB.y, eB.xw, Vec3{}, dB, out);
+        add_point_gradient(p_, v, q.front.mesh, eF.y, eF.xw, Vec3{}, dF, out);
+        add_point_gradient(p_, v, q.back.mesh, eB.y, eB.xw, Vec3{}, dB, out);
     });
     for_each_intersection([&](const IntersectionSample& q) {
-        const IntersectionGeometry g = intersection_geometry(q, s_, p_);
+        const IntersectionGeometry g = intersection_geometry(q, c_);
         if (!g.ok) return;
-        double G[3];
-        gather(s_, Footprint(s_.filter, q.u, q.v), grad_image, G);
-        double S[2] = {0, 0};  // sum_c w G_c (L_c - b_c) on each side
+        const Gathered gg = gather(Footprint(s_.filter, q.u, q.v), grad_image, W, H, C, false);
+        double S[2] = {0, 0};  // sum_c w G_c (A_c - b_c) on each side
         for (int i = 0; i < 2; ++i)
-            for (int c = 0; c < 3; ++c) S[i] += q.weight * G[c] * (g.e[i].L[c] - s_.background[c]);
+            for (int ch = 0; ch < C; ++ch) S[i] += q.weight * gg.G[ch] * (g.e[i].value[ch] - c_.background(ch));
         // integrand (S_A - S_B) (kappa_A n_A.v_A + kappa_B n_B.v_B) - S_A phi.v_A + S_B phi.v_B
         const Vec3 fA = ((S[0] - S[1]) * g.kappa[0]) * g.e[0].nc + (-S[0]) * g.phi;
         const Vec3 fB = ((S[0] - S[1]) * g.kappa[1]) * g.e[1].nc + S[1] * g.phi;
-        add_point_gradient(p_, q.side[0].mesh, g.e[0].y, g.e[0].xw, Vec3{}, fA, out);
-        add_point_gradient(p_, q.side[1].mesh, g.e[1].y, g.e[1].xw, Vec3{}, fB, out);
+        add_point_gradient(p_, v, q.side[0].mesh, g.e[0].y, g.e[0].xw, Vec3{}, fA, out);
+        add_point_gradient(p_, v, q.side[1].mesh, g.e[1].y, g.e[1].xw, Vec3{}, fB, out);
     });
     for_each_shadow([&](const ShadowEdgeSample& q) {
-        const ShadowGeometry g = shadow_geometry(q, s_, p_);
+        const ShadowGeometry g = shadow_geometry(q, c_);
         if (!g.ok) return;
-        double G[3];
-        gather(s_, Footprint(s_.filter, g.rec.proj), grad_image, G);
-        const double k = q.weight * g.sign * (G[0] * g.dL[0] + G[1] * g.dL[1] + G[2] * g.dL[2]);
+        const Gathered gg = gather(Footprint(s_.filter, g.rec.proj.u, g.rec.proj.v), grad_image, W, H, C, false);
+        const double k = q.weight * g.sign * (gg.G[0] * g.dL[0] + gg.G[1] * g.dL[1] + gg.G[2] * g.dL[2]);
         if (k == 0) return;
         // contribution k * cross(D pi delta, t_img) = Q . delta, delta = P_d w
         const Vec3 Q = (k * g.t_img[1]) * g.du_w + (-k * g.t_img[0]) * g.dv_w;
         const Vec3 r = Q - (dot(g.d, Q) / g.nd) * g.n;  // P_d^T Q
-        for (int i = 0; i < 3; ++i) out.light_pos[3 * q.light + i] += (1 - g.s) * r[i];
-        add_point_gradient(p_, q.occluder, q.e_rest - pivot_of(s_, q.occluder), g.e_w, g.s * r, Vec3{}, out);
-        add_point_gradient(p_, q.receiver.mesh, g.rec.y, g.rec.xw, -r, Vec3{}, out);
+        const LightKind kind = s_.light_kind[q.light];
+        if (kind == LightKind::Point) {
+            for (int i = 0; i < 3; ++i) out.light_vec[3 * q.light + i] += (1 - g.s) * r[i];
+        } else {  // adjoint of light_shift: s / |w| (I - d d^T)
+            const double len = length(p_.light_v(q.light));
+            const Vec3 adj = (g.s / len) * (r - dot(r, g.d) * g.d);
+            for (int i = 0; i < 3; ++i) out.light_vec[3 * q.light + i] += adj[i];
+        }
+        add_point_gradient(p_, v, q.occluder, q.e_rest - pivot_of(s_, q.occluder), g.e_w, g.e_coef * r, Vec3{}, out);
+        add_point_gradient(p_, v, q.receiver.mesh, g.rec.y, g.rec.xw, -r, Vec3{}, out);
     });
 }
 
 void BoundaryTerms::add_tangent(const ParamSet& d, double* image) const {
-    const ImageView view{image, s_.intr.width, 0, s_.intr.height};
+    const int C = s_.channels.count, v = c_.view;
+    const ImageView view{image, s_.width, 0, s_.height, C};
+    double value[Channels::kMax];
     for_each_primary([&](const PrimaryEdgeSample& q) {
-        const SampleEval eF = evaluate_sample(q.front, s_, p_, true), eB = evaluate_sample(q.back, s_, p_, true);
+        const SampleEval eF = evaluate_sample(q.front, c_, true), eB = evaluate_sample(q.back, c_, true);
         if (!eF.valid || !eB.valid) return;
-        const Vec3 vF = point_motion(p_, d, q.front.mesh, eF.y, Vec3{}, eF.xw, Vec3{}).dxc;
-        const Vec3 vB = point_motion(p_, d, q.back.mesh, eB.y, Vec3{}, eB.xw, Vec3{}).dxc;
+        const Vec3 vF = point_motion(p_, d, v, q.front.mesh, eF.y, Vec3{}, eF.xw, Vec3{}).dxc;
+        const Vec3 vB = point_motion(p_, d, v, q.back.mesh, eB.y, Vec3{}, eB.xw, Vec3{}).dxc;
         const Projection &pf = eF.proj, &pb = eB.proj;
         const double du = (pf.du[0] * vF.x + pf.du[2] * vF.z) - (pb.du[0] * vB.x + pb.du[2] * vB.z);
         const double dv = (pf.dv[1] * vF.y + pf.dv[2] * vF.z) - (pb.dv[1] * vB.y + pb.dv[2] * vB.z);
         const double vn = q.nu[0] * du + q.nu[1] * dv;
-        double value[3];
-        for (int c = 0; c < 3; ++c) value[c] = -q.weight * (eB.L[c] - s_.background[c]) * vn;
-        splat_rgb(Footprint(s_.filter, q.u, q.v), value, view);
+        for (int ch = 0; ch < C; ++ch) value[ch] = -q.weight * (eB.value[ch] - c_.background(ch)) * vn;
+        splat_values(Footprint(s_.filter, q.u, q.v), value, view);
     });
     for_each_intersection([&](const IntersectionSample& q) {
-        const IntersectionGeometry g = intersection_geometry(q, s_, p_);
+        const IntersectionGeometry g = intersection_geometry(q, c_);
         if (!g.ok) return;
-        Vec3 v[2];
+        Vec3 vel[2];
         for (int i = 0; i < 2; ++i)
-            v[i] = point_motion(p_, d, q.side[i].mesh, g.e[i].y, Vec3{}, g.e[i].xw, Vec3{}).dxc;
-        const double curve = g.kappa[0] * dot(g.e[0].nc, v[0]) + g.kappa[1] * dot(g.e[1].nc, v[1]);
-        const double pa = dot(g.phi, v[0]), pb = dot(g.phi, v[1]);
-        double value[3];
-        for (int c = 0; c < 3; ++c) {
-            const double dA = g.e[0].L[c] - s_.background[c], dB = g.e[1].L[c] - s_.background[c];
-            value[c] = q.weight * ((dA - dB) * curve - dA * pa + dB * pb);
+            vel[i] = point_motion(p_, d, v, q.side[i].mesh, g.e[i].y, Vec3{}, g.e[i].xw, Vec3{}).dxc;
+        const double curve = g.kappa[0] * dot(g.e[0].nc, vel[0]) + g.kappa[1] * dot(g.e[1].nc, vel[1]);
+        const double pa = dot(g.phi, vel[0]), pb = dot(g.phi, vel[1]);
+        for (int ch = 0; ch < C; ++ch) {
+            const double dA = g.e[0].value[ch] - c_.background(ch), dB = g.e[1].value[ch] - c_.background(ch);
+            value[ch] = q.weight * ((dA - dB) * curve - dA * pa + dB * pb);
         }
-        splat_rgb(Footprint(s_.filter, q.u, q.v), value, view);
+        splat_values(Footprint(s_.filter, q.u, q.v), value, view);
     });
     for_each_shadow([&](const ShadowEdgeSample& q) {
-        const ShadowGeometry g = shadow_geometry(q, s_, p_);
+        const ShadowGeometry g = shadow_geometry(q, c_);
         if (!g.ok) return;
+        const LightKind kind = s_.light_kind[q.light];
         const Vec3 de = world_velocity(d, q.occluder, q.e_rest - pivot_of(s_, q.occluder));
         const Vec3 dy = world_velocity(d, q.receiver.mesh, g.rec.y);
-        const Vec3 delta = g.project_on_receiver((1 - g.s) * d.light_p(q.light) + g.s * de - dy);
+        const Vec3 shift = light_shift(g, kind, p_.light_v(q.light), d.light_v(q.light));
+        const Vec3 delta = g.project_on_receiver(shift + g.e_coef * de - dy);
         const double a0 = dot(g.du_w, delta), a1 = dot(g.dv_w, delta);
         const double val = q.weight * g.sign * (a0 * g.t_img[1] - a1 * g.t_img[0]);
-        double value[3];
-        for (int c = 0; c < 3; ++c) value[c] = g.dL[c] * val;
-        splat_rgb(Footprint(s_.filter, g.rec.proj), value, view);
+        for (int ch = 0; ch < C; ++ch) value[ch] = ch < 3 ? g.dL[ch] * val : 0.0;
+        splat_values(Footprint(s_.filter, g.rec.proj.u, g.rec.proj.v), value, view);
     });
 }
 

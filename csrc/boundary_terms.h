@@ -13,7 +13,9 @@
 //     dI_j += int W_j [(L_A - b) (v_G - v_A) - (L_B - b) (v_G - v_B)] . nu_A ds
 // Shadow of light l (occluder edge point e, receiver point y on the lit
 // side; y moves with the shadow ray through e, y_R with the receiver):
-//     dI_j += int W_j dL_l ((v_shadow - v_R) . nu_lit) ds,  dL_l = rho/pi I_l g_l(y)
+//     dI_j += int W_j dL_l ((v_shadow - v_R) . nu_lit) ds,  dL_l = rho I_l g_l(y)
+// L and b are every channel the render makes (rgb, mask, depth, normal, uv);
+// shadows change rgb only.
 #pragma once
 #include <memory>
 #include <vector>
@@ -21,6 +23,7 @@
 #include "embree_scene.h"
 #include "params.h"
 #include "parallel.h"
+#include "sample_eval.h"
 
 namespace tigd {
 
@@ -39,7 +42,7 @@ struct IntersectionSample {
 };
 
 struct ShadowEdgeSample {
-    int light = 0, occluder = 0;
+    int light = 0, occluder = 0;  // a point or directional light
     Vec3 e_rest;       // occluder edge point (rest frame)
     Vec3 edge_rest;    // edge direction b - a (rest frame)
     Vec3 inward_rest;  // from e toward the occluder's side of the edge (rest frame)
@@ -55,18 +58,18 @@ struct EdgeCounts {
 
 struct EdgePlan;
 
-// The terms `s` asks for (s.primary_edges, s.intersection_pairs,
-// s.shadow_edges) at the pose p. Construction finds the contour edges and
-// intersection segments and how many samples each term gets; the samples
-// are traced in batches by each use and dropped, so memory does not grow
-// with edge_spp. All arguments must outlive this.
+// The terms the settings ask for (primary_edges, intersection_pairs,
+// shadow_edges) in one view of one batch element (the context). Construction
+// finds the contour edges and intersection segments and how many samples each
+// term gets; the samples are traced in batches by each use and dropped, so
+// memory does not grow with edge_spp. All arguments must outlive this.
 class BoundaryTerms {
   public:
-    BoundaryTerms(const TopLevel& top, const Settings& s, const ParamSet& p, const Poll& poll);
+    BoundaryTerms(const TopLevel& top, const SampleContext& context, const Poll& poll);
     ~BoundaryTerms();
     // out += d/dparams of sum_j,c grad_image[j,c] * (boundary part of dI_j,c)
     void add_gradient(const double* grad_image, ParamSet& out) const;
-    // image (H*W*3) += boundary part of dI along the tangent d
+    // image (H*W*channels) += boundary part of dI along the tangent d
     void add_tangent(const ParamSet& d, double* image) const;
     EdgeCounts counts() const;  // traces the samples to count those kept
 
@@ -76,7 +79,7 @@ class BoundaryTerms {
     void plan_shadows();
     bool make_primary(int64_t k, PrimaryEdgeSample& out) const;  // false: sample k contributes nothing
     bool make_intersection(int64_t k, IntersectionSample& out) const;
-    bool make_shadow(int64_t k, ShadowEdgeSample& out) const;
+    bool make_shadow(int light, int64_t k, ShadowEdgeSample& out) const;
     template <class Consume>
     void for_each_primary(Consume&& consume) const;
     template <class Consume>
@@ -84,10 +87,12 @@ class BoundaryTerms {
     template <class Consume>
     void for_each_shadow(Consume&& consume) const;
     const TopLevel& top_;
+    const SampleContext& c_;
     const Settings& s_;
     const ParamSet& p_;
     const Poll& poll_;
-    std::unique_ptr<EdgePlan> primary_, intersection_, shadow_;
+    std::unique_ptr<EdgePlan> primary_, intersection_;
+    std::vector<std::unique_ptr<EdgePlan>> shadow_;  // one per light
 };
 
 }  // namespace tigd

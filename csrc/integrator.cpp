@@ -16,158 +16,210 @@ namespace {
 constexpr int kBandRows = 8;   // rows of samples per task
 constexpr int kPacket = 4;     // 4x4 pixels per packet of 16 rays
 constexpr int kRecordChunk = 4096;
-
-ParamSet zeros_like(const ParamSet& p) {
-    ParamSet z;
-    z.resize(p.num_meshes, p.num_lights);
-    return z;
-}
+constexpr int kTangentsPerPass = 16;  // sample_eval.h: splat_tangent's kMaxK
 
 // Fills a packet of primary rays from the camera centre through (us, vs).
-void make_primary_packet(const Settings& s, const Mat3& Rc, const Vec3& tc, const double* us, const double* vs,
-                         RTCRayHit16& rh, Vec3* dirs) {
+void make_primary_packet(const SampleContext& c, const double* us, const double* vs, RTCRayHit16& rh, Vec3* dirs) {
     for (int i = 0; i < 16; ++i) {
-        dirs[i] = mul(Rc, camera_ray_dir(s.intr, us[i], vs[i]));
-        set_hit_lane(rh, i, tc, dirs[i]);
+        dirs[i] = mul(c.Rc, camera_ray_dir(c.intr, us[i], vs[i]));
+        set_hit_lane(rh, i, c.tc, dirs[i]);
     }
 }
 
-}  // namespace
-
-Integrator::Integrator(const std::vector<std::shared_ptr<MeshBVH>>& meshes, const Settings& settings,
-                       const ParamSet& params)
-    : s_(settings), p_(params), top_(new TopLevel(meshes, params, settings.pivots)), band_px_(settings.filter.band()) {}
-
-int Integrator::num_bands() const {
-    const int rows = s_.intr.height + 2 * band_px_;
-    return (rows + kBandRows - 1) / kBandRows;
+// Sparse appearance gradients into their dense buffers (task order: see InOrder).
+void commit_sparse(const SparseGrad& g, AppearanceGrad& out) {
+    for (const SparseGrad::Entry& e : g.entries) {
+        double* dst = out.target[e.target].data() + 3 * static_cast<size_t>(e.index);
+        for (int c = 0; c < 3; ++c) dst[c] += e.v[c];
+    }
 }
 
-// Each task splats into a private strip of rows [rows[k].first, rows[k].second);
-// every pixel is then base + the strips that cover it, added in task order: no
-// locks, no barrier between tasks, and the same sum on any thread count.
-// `rows` must be sorted by first row (bands, and chunks of band-ordered records, are).
-void splat_strips(const Settings& s, const std::vector<std::pair<int, int>>& rows, const double base[3],
-                  const std::function<void(int, const ImageView&)>& f, const Poll& poll, ImageOut out) {
-    const int n = static_cast<int>(rows.size()), W = s.intr.width, H = s.intr.height;
+// Each task splats into a private strip of rows [rows[k].first, rows[k].second)
+// of image image_of[k]; every pixel is then base + the strips of its image that
+// cover it, added in task order: no locks, no barrier between tasks, and the
+// same sum on any thread count. Within an image, strips must be sorted by first row.
+void splat_strips(const Settings& s, int images, int stride, const std::vector<int>& image_of,
+                  const std::vector<std::pair<int, int>>& rows, const std::function<void(int, const double*, double*)>& base,
+                  const std::function<void(int, const ImageView&)>& f, const Poll& poll, double* out64, float* out32) {
+    const int n = static_cast<int>(rows.size()), W = s.width, H = s.height;
     std::vector<ImageView> strips(n);
     std::vector<std::vector<double>> storage(n);
     for (int k = 0; k < n; ++k) {
         const int row0 = std::max(0, rows[k].first), row1 = std::min(H, rows[k].second);
-        strips[k] = ImageView{nullptr, W, row0, std::max(row0, row1)};
+        strips[k] = ImageView{nullptr, W, row0, std::max(row0, row1), stride};
     }
     parallel_for(
         n, s.threads,
         [&](int k) {
-            storage[k].assign(static_cast<size_t>(strips[k].row1 - strips[k].row0) * W * 3, 0.0);
+            storage[k].assign(static_cast<size_t>(strips[k].row1 - strips[k].row0) * W * stride, 0.0);
             strips[k].data = storage[k].data();
             f(k, strips[k]);
         },
         poll);
-    const size_t row_len = static_cast<size_t>(W) * 3;
-    std::vector<double> acc(row_len);
-    for (int row = 0, first = 0; row < H; ++row) {
-        while (first < n && strips[first].row1 <= row) ++first;  // a finished prefix
-        for (size_t i = 0; i < row_len; ++i) acc[i] = base[i % 3];
-        for (int k = first; k < n && strips[k].row0 <= row; ++k) {
-            if (row >= strips[k].row1) continue;
-            const double* src = strips[k].pixel(row, 0);
-            for (size_t i = 0; i < row_len; ++i) acc[i] += src[i];
-        }
-        if (out.f64) std::copy(acc.begin(), acc.end(), out.f64 + row * row_len);
-        if (out.f32)
-            for (size_t i = 0; i < row_len; ++i) out.f32[row * row_len + i] = static_cast<float>(acc[i]);
-    }
+    std::vector<std::vector<int>> of_image(images);
+    for (int k = 0; k < n; ++k) of_image[image_of[k]].push_back(k);
+    const size_t row_len = static_cast<size_t>(W) * stride, image_len = row_len * H;
+    parallel_for(
+        images, s.threads,
+        [&](int img) {
+            const std::vector<int>& ks = of_image[img];
+            std::vector<double> acc(row_len), px(stride);
+            base(img, nullptr, px.data());
+            for (int row = 0, first = 0; row < H; ++row) {
+                while (first < static_cast<int>(ks.size()) && strips[ks[first]].row1 <= row) ++first;  // finished
+                for (size_t i = 0; i < row_len; ++i) acc[i] = px[i % stride];
+                for (int q = first; q < static_cast<int>(ks.size()) && strips[ks[q]].row0 <= row; ++q) {
+                    const ImageView& st = strips[ks[q]];
+                    if (row >= st.row1) continue;
+                    const double* src = st.pixel(row, 0);
+                    for (size_t i = 0; i < row_len; ++i) acc[i] += src[i];
+                }
+                const size_t at = img * image_len + row * row_len;
+                if (out64) std::copy(acc.begin(), acc.end(), out64 + at);
+                if (out32)
+                    for (size_t i = 0; i < row_len; ++i) out32[at + i] = static_cast<float>(acc[i]);
+            }
+        },
+        poll);
+}
+}  // namespace
+
+Integrator::Integrator(const MeshList& meshes, const Settings& settings, const std::vector<ParamSet>& params,
+                       const Appearance& look)
+    : meshes_(meshes), s_(settings), p_(params), look_(look), band_px_(settings.filter.band()) {
+    for (const ParamSet& p : p_) tops_.emplace_back(new TopLevel(meshes, p, settings.pivots));
 }
 
-void Integrator::splat_bands(const double base[3], const std::function<void(int, const ImageView&)>& f,
-                             const Poll& poll, ImageOut out) const {
+int Integrator::num_bands() const {
+    const int rows = s_.height + 2 * band_px_;
+    return (rows + kBandRows - 1) / kBandRows;
+}
+
+int Integrator::num_tasks() const {
+    return static_cast<int>(p_.size()) * (p_.empty() ? 0 : p_[0].num_views) * num_bands();
+}
+
+size_t Integrator::image_values() const {
+    return static_cast<size_t>(s_.width) * s_.height * s_.channels.count;
+}
+
+Integrator::Task Integrator::task(int k) const {
+    const int nb = num_bands(), V = p_[0].num_views;
+    return Task{k / (nb * V), (k / nb) % V, k % nb};
+}
+
+void Integrator::splat_tasks(int stride, const std::function<void(int, const double*, double*)>& base,
+                             const std::function<void(int, const ImageView&)>& f, const Poll& poll, double* out64,
+                             float* out32) const {
     // a band's samples reach its rows plus the filter's reach
-    std::vector<std::pair<int, int>> rows(num_bands());
-    for (int k = 0; k < num_bands(); ++k) {
-        const int y0 = -band_px_ + k * kBandRows;
+    const int n = num_tasks(), nb = num_bands();
+    std::vector<std::pair<int, int>> rows(n);
+    std::vector<int> image_of(n);
+    for (int k = 0; k < n; ++k) {
+        const int band = k % nb, y0 = -band_px_ + band * kBandRows;
         rows[k] = {y0 - band_px_, y0 + kBandRows + band_px_};
+        image_of[k] = k / nb;
     }
-    splat_strips(s_, rows, base, f, poll, out);
+    splat_strips(s_, n / std::max(nb, 1), stride, image_of, rows, base, f, poll, out64, out32);
 }
 
-template <bool kStoreDensity, class Consume>
-void Integrator::trace_packet(const int* valid, const double* us, const double* vs, PacketScratch& scratch,
-                              Consume&& consume) const {
-    const Mat3 Rc = p_.camera_R();
-    const Vec3 tc = p_.camera_t();
+template <bool kStoreDensity, class Consume, class Miss>
+void Integrator::trace_packet(const Task& t, const int* valid, const double* us, const double* vs,
+                              PacketScratch& scratch, Consume&& consume, Miss&& miss) const {
+    const SampleContext c = context(t.b, t.v);
+    const ParamSet& p = p_[t.b];
+    const TopLevel& top = *tops_[t.b];
     RTCIntersectContext ctx;
     rtcInitIntersectContext(&ctx);
     ctx.flags = RTC_INTERSECT_CONTEXT_FLAG_COHERENT;
     RTCRayHit16 rh;
     Vec3 dirs[16];
-    make_primary_packet(s_, Rc, tc, us, vs, rh, dirs);
-    rtcIntersect16(valid, top_->scene(), &ctx, &rh);
+    make_primary_packet(c, us, vs, rh, dirs);
+    rtcIntersect16(valid, top.scene(), &ctx, &rh);
 
     // per-band scratch (see trace_band): no per-packet zeroing of these arrays
     HitRecord* rec = scratch.rec;
     Vec3* xw = scratch.xw;
     Vec3* nw = scratch.nw;
     int* hit = scratch.hit;
+    bool smooth = false;
     for (int i = 0; i < 16; ++i) {
         hit[i] = 0;
-        if (!valid[i] || rh.hit.geomID[i] == RTC_INVALID_GEOMETRY_ID) continue;
+        if (!valid[i]) continue;
+        if (rh.hit.geomID[i] == RTC_INVALID_GEOMETRY_ID) {
+            miss(i, us[i], vs[i]);
+            continue;
+        }
         const unsigned m = rh.hit.instID[0][i];
         Vec3 xwi, nwi;
-        if (!make_hit_record(*top_, s_, p_, m, rh.hit.primID[i], rh.hit.u[i], rh.hit.v[i], dirs[i], rec[i], xwi, nwi))
-            continue;  // degenerate face: treated as a miss
+        if (!make_hit_record(top, s_, p, m, rh.hit.primID[i], rh.hit.u[i], rh.hit.v[i], dirs[i], rec[i], xwi, nwi)) {
+            miss(i, us[i], vs[i]);  // degenerate face: treated as a miss
+            continue;
+        }
         if (kStoreDensity) {  // evaluate_sample checks the projection of the others
-            const Vec3 xc = mul_t(Rc, xwi - tc), nc = mul_t(Rc, nwi);
-            const Projection pr = project(s_.intr, xc, nc, s_.grazing_cos);
+            const Vec3 xc = mul_t(c.Rc, xwi - c.tc), nc = mul_t(c.Rc, nwi);
+            const Projection pr = project(c.intr, xc, nc, s_.grazing_cos);
             if (!pr.valid) continue;
-            rec[i].logJ0 = log_area_jacobian(s_.intr, xc, nc, pr, s_.grazing_cos);
+            rec[i].logJ0 = log_area_jacobian(c.intr, xc, nc, pr, s_.grazing_cos);
             if (!std::isfinite(rec[i].logJ0)) continue;
         }
+        smooth |= look_.of(static_cast<int>(m)).smooth();
         xw[i] = xwi;
         nw[i] = nwi;
         hit[i] = -1;
     }
 
-    for (int l = 0; l < p_.num_lights; ++l) {
-        const Vec3 lp = p_.light_p(l);
+    Vec3 ns_w[16], start[16];
+    for (int i = 0; i < 16; ++i) {
+        if (!hit[i]) continue;
+        if (smooth) {
+            const int m = rec[i].mesh;
+            shading_frame(*meshes_[m], look_.of(m), rec[i], p.mesh_R(m), ParamSet::load_vec(&s_.pivots[3 * m]),
+                          p.mesh_t(m), xw[i], nw[i], ns_w[i], start[i]);
+        } else {
+            ns_w[i] = nw[i];
+            start[i] = xw[i];
+        }
+    }
+    for (int l = 0; l < p.num_lights; ++l) {
         RTCRay16 sr;
         alignas(64) int svalid[16];
         bool any = false;
         for (int i = 0; i < 16; ++i) {
             svalid[i] = 0;
             if (!hit[i]) continue;
-            const Vec3 d = lp - xw[i];
-            if (!(dot(nw[i], d) > 0)) continue;  // light behind the surface: no contribution, no ray
-            const Vec3 o = shadow_origin(s_, rec[i].mesh, xw[i], nw[i]);
-            set_shadow_lane(sr, i, o, lp - o);
+            const ShadowRay r = shadow_ray(s_, p, rec[i].mesh, l, xw[i], nw[i], ns_w[i], start[i]);
+            if (r.always_lit) rec[i].visible |= uint64_t{1} << l;
+            if (!r.needed) continue;  // light behind the surface: no contribution, no ray
+            set_shadow_lane(sr, i, r.origin, r.dir, r.tnear, r.tfar);
             svalid[i] = -1;
             any = true;
         }
         if (!any) continue;
         RTCIntersectContext sctx;
         rtcInitIntersectContext(&sctx);
-        rtcOccluded16(svalid, top_->scene(), &sctx, &sr);
+        rtcOccluded16(svalid, top.scene(), &sctx, &sr);
         for (int i = 0; i < 16; ++i)
             if (svalid[i] && sr.tfar[i] >= 0) rec[i].visible |= (uint64_t{1} << l);
     }
     for (int i = 0; i < 16; ++i)
-        if (hit[i]) consume(rec[i]);
+        if (hit[i]) consume(rec[i], i, us[i], vs[i]);
 }
 
-template <bool kStoreDensity, class Consume>
-void Integrator::trace_band(int band, Consume&& consume) const {
+template <bool kStoreDensity, class Consume, class Miss>
+void Integrator::trace_band(const Task& t, Consume&& consume, Miss&& miss) const {
     PacketScratch scratch;
-    for_each_packet(band, [&](const int* valid, const double* us, const double* vs) {
-        trace_packet<kStoreDensity>(valid, us, vs, scratch, consume);
+    for_each_packet(t.band, [&](const int* valid, const double* us, const double* vs) {
+        trace_packet<kStoreDensity>(t, valid, us, vs, scratch, consume, miss);
     });
 }
 
 template <class PacketFn>
 void Integrator::for_each_packet(int band, PacketFn&& fn) const {
     const int b = band_px_;
-    const int x0 = -b, x1 = s_.intr.width + b;
+    const int x0 = -b, x1 = s_.width + b;
     const int y0 = -b + band * kBandRows;
-    const int y1 = std::min(y0 + kBandRows, s_.intr.height + b);
+    const int y1 = std::min(y0 + kBandRows, s_.height + b);
     const uint64_t ext_w = static_cast<uint64_t>(x1 - x0);
     alignas(64) int valid[16];
     double us[16], vs[16];
@@ -193,133 +245,254 @@ void Integrator::for_each_packet(int band, PacketFn&& fn) const {
 }
 
 template <class Consume>
-void Integrator::band_hits(int band, const SampleCache* cache, Consume&& consume) const {
-    if (cache && cache->has(band)) {
-        cache->band(band).for_each(consume);
+void Integrator::task_hits(int k, const SampleCache* cache, Consume&& consume) const {
+    if (cache && cache->has(k)) {
+        cache->band(k).for_each(consume);
     } else {
-        trace_band<false>(band, consume);
+        trace_band<false>(task(k), [&](const HitRecord& r, int, double, double) { consume(r); },
+                          [](int, double, double) {});
     }
 }
 
 void Integrator::image(const Poll& poll, SampleCache* keep, ImageOut out) const {
     const double w = 1.0 / s_.spp;
+    const int C = s_.channels.count, W = s_.width, H = s_.height;
+    // ids: the mesh and face of each pixel's sample nearest its centre (-1: a miss)
+    std::vector<float> nearest;
+    if (out.ids) {
+        nearest.assign(static_cast<size_t>(p_.size()) * p_[0].num_views * W * H, INFINITY);
+        std::fill(out.ids, out.ids + nearest.size() * 2, -1);
+    }
+    auto note_id = [&](const Task& t, double u, double v, int32_t mesh, int32_t face) {
+        const int col = static_cast<int>(std::floor(u)), row = static_cast<int>(std::floor(v));
+        if (col < 0 || col >= W || row < 0 || row >= H) return;
+        const double du = u - col - 0.5, dv = v - row - 0.5;
+        const size_t at = (static_cast<size_t>(t.b * p_[0].num_views + t.v) * H + row) * W + col;
+        const float d2 = static_cast<float>(du * du + dv * dv);
+        if (d2 < nearest[at]) {  // strictly nearer: the first of equals wins (samples come in a fixed order)
+            nearest[at] = d2;
+            out.ids[2 * at] = mesh;
+            out.ids[2 * at + 1] = face;
+        }
+    };
     // Misses contribute W (b - b) = 0: the constant background is a control
     // variate, so a constant background is exact in every pixel, and the
-    // image is b + sum_i W (L_i - b) / spp, still linear and unbiased.
-    splat_bands(
-        s_.background,
-        [&](int band, const ImageView& strip) {
+    // image is b + sum_i W (A_i - b) / spp, still linear and unbiased.
+    const int nb = num_bands(), V = p_[0].num_views;
+    splat_tasks(
+        C,
+        [&](int img, const double*, double* px) {
+            const SampleContext c = context(img / V, img % V);
+            for (int ch = 0; ch < C; ++ch) px[ch] = c.background(ch);
+        },
+        [&](int k, const ImageView& strip) {
+            const Task t{k / (nb * V), (k / nb) % V, k % nb};
+            const SampleContext c = context(t.b, t.v);
             HitList hits;
             bool keeping = keep != nullptr;
-            trace_band<false>(band, [&](const HitRecord& r) {
-                if (keeping && hits.needs_block()) {
-                    if (HitRecord* block = keep->take_block()) {
-                        hits.add_block(block);
-                    } else {  // budget spent: this band will be re-traced
-                        keep->give_back(hits);
-                        keeping = false;
+            trace_band<false>(
+                t,
+                [&](const HitRecord& r, int, double u, double v) {
+                    if (keeping && hits.needs_block()) {
+                        if (HitRecord* block = keep->take_block()) {
+                            hits.add_block(block);
+                        } else {  // budget spent: this band will be re-traced
+                            keep->give_back(hits);
+                            keeping = false;
+                        }
                     }
+                    if (keeping) hits.push_back(r);
+                    if (out.ids) note_id(t, u, v, r.mesh, static_cast<int32_t>(r.face));
+                    splat_primal(evaluate_sample(r, c, true), c, w, strip);
+                },
+                [&](int, double u, double v) {
+                    if (out.ids) note_id(t, u, v, -1, -1);
+                });
+            if (keeping) keep->keep(k, std::move(hits));
+        },
+        poll, out.f64, out.f32);
+}
+
+std::vector<double> Integrator::tangent(const std::vector<ParamSet>& d, const std::vector<const LookTangent*>& dl,
+                                        int K, const Poll& poll, const SampleCache* cache) const {
+    const int B = static_cast<int>(p_.size()), V = p_[0].num_views, C = s_.channels.count, nb = num_bands();
+    const size_t per_image = image_values();
+    std::vector<double> out(static_cast<size_t>(K) * B * V * per_image, 0.0);
+    const double w = 1.0 / s_.spp;
+    // K tangents in passes of up to kTangentsPerPass, sharing each pass's trace and evaluation
+    for (int k0 = 0; k0 < K; k0 += kTangentsPerPass) {
+        const int Kp = std::min(kTangentsPerPass, K - k0);
+        std::vector<double> pass(static_cast<size_t>(B) * V * per_image * Kp);
+        splat_tasks(
+            Kp * C,
+            [&](int img, const double*, double* px) {  // the image is b + ...: its tangent starts at db
+                const SampleContext c = context(img / V, img % V);
+                for (int k = 0; k < Kp; ++k)
+                    for (int ch = 0; ch < C; ++ch)
+                        px[k * C + ch] = (ch < 3 && c.s.channels.rgb == 0) ? d[(k0 + k) * B + img / V].background[ch] : 0.0;
+            },
+            [&](int task_k, const ImageView& strip) {
+                const Task t{task_k / (nb * V), (task_k / nb) % V, task_k % nb};
+                const SampleContext c = context(t.b, t.v);
+                ParamSet dk[kTangentsPerPass];
+                const LookTangent* lk[kTangentsPerPass];
+                for (int k = 0; k < Kp; ++k) {
+                    dk[k] = d[(k0 + k) * B + t.b];
+                    lk[k] = dl.empty() ? nullptr : dl[k0 + k];
                 }
-                if (keeping) hits.push_back(r);
-                splat_primal(evaluate_sample(r, s_, p_, true), s_, w, strip);
-            });
-            if (keeping) keep->keep(band, std::move(hits));
-        },
-        poll, out);
+                task_hits(task_k, cache, [&](const HitRecord& r) {
+                    splat_tangent(evaluate_sample(r, c, true), r, c, dk, lk, Kp, w, strip);
+                });
+            },
+            poll, pass.data(), nullptr);
+        // de-interleave (B, V, H, W, Kp, C) into K images of (B, V, H, W, C)
+        const size_t pixels = static_cast<size_t>(B) * V * s_.width * s_.height;
+        for (int k = 0; k < Kp; ++k) {
+            double* dst = out.data() + static_cast<size_t>(k0 + k) * B * V * per_image;
+            for (size_t q = 0; q < pixels; ++q)
+                for (int ch = 0; ch < C; ++ch) dst[q * C + ch] = pass[(q * Kp + k) * C + ch];
+        }
+    }
+    if (s_.primary_edges || s_.shadow_edges || !s_.intersection_pairs.empty()) {
+        run_boundary(
+            [&](int b, int v, const BoundaryTerms& terms) {
+                for (int k = 0; k < K; ++k)
+                    terms.add_tangent(d[k * B + b], out.data() + (static_cast<size_t>(k) * B * V + b * V + v) * per_image);
+            },
+            poll);
+    }
+    return out;
 }
 
-std::vector<double> Integrator::tangent(const ParamSet& d, const Poll& poll, const SampleCache* cache) const {
-    std::vector<double> img(static_cast<size_t>(s_.intr.width) * s_.intr.height * 3);
-    const double w = 1.0 / s_.spp;
-    const double zero[3] = {0, 0, 0};
-    splat_bands(
-        zero,
-        [&](int band, const ImageView& strip) {
-            band_hits(band, cache, [&](const HitRecord& r) {
-                splat_tangent(evaluate_sample(r, s_, p_, true), r, s_, p_, d, w, strip);
-            });
-        },
-        poll, ImageOut{img.data(), nullptr});
-    if (s_.primary_edges || s_.shadow_edges) BoundaryTerms(*top_, s_, p_, poll).add_tangent(d, img.data());
-    return img;
+void Integrator::run_boundary(const std::function<void(int, int, const BoundaryTerms&)>& f, const Poll& poll) const {
+    const int B = static_cast<int>(p_.size()), V = p_[0].num_views;
+    for (int b = 0; b < B; ++b)
+        for (int v = 0; v < V; ++v) {
+            const SampleContext c = context(b, v);
+            f(b, v, BoundaryTerms(*tops_[b], c, poll));
+        }
 }
 
-ParamSet Integrator::gradient(const double* grad_image, const Poll& poll, const SampleCache* cache) const {
-    const int n = num_bands();
-    std::vector<ParamSet> partial(n, zeros_like(p_));
+std::vector<ParamSet> Integrator::gradient(const double* grad_image, const Poll& poll, const SampleCache* cache,
+                                           AppearanceGrad* agrad) const {
+    const int n = num_tasks(), B = static_cast<int>(p_.size()), V = p_[0].num_views, nb = num_bands();
+    std::vector<ParamSet> partial(n);
     const double w = 1.0 / s_.spp;
+    const size_t per_image = image_values();
+    InOrder order;
     parallel_for(
         n, s_.threads,
-        [&](int band) {
+        [&](int k) {
             // accumulate in a task-local set: neighbouring entries of `partial`
             // share cache lines, and two threads writing them would thrash
-            ParamSet acc = zeros_like(p_);
-            band_hits(band, cache, [&](const HitRecord& r) {
-                accumulate_gradient(evaluate_sample(r, s_, p_, true), r, s_, p_, w, grad_image, acc);
-            });
-            partial[band] = std::move(acc);
+            const Task t{k / (nb * V), (k / nb) % V, k % nb};
+            const SampleContext c = context(t.b, t.v);
+            const double* g = grad_image + static_cast<size_t>(t.b * V + t.v) * per_image;
+            ParamSet acc = p_[t.b].zeros();
+            SparseGrad sparse;
+            try {
+                task_hits(k, cache, [&](const HitRecord& r) {
+                    accumulate_gradient(evaluate_sample(r, c, true), r, c, w, g, acc, agrad ? &sparse : nullptr);
+                });
+                if (agrad) order.run(k, [&] { commit_sparse(sparse, *agrad); });
+            } catch (...) {
+                order.abort();
+                throw;
+            }
+            partial[k] = std::move(acc);
         },
         poll);
-    ParamSet total = zeros_like(p_);
-    for (const ParamSet& g : partial) total.accumulate(g);  // fixed order: deterministic
-    if (s_.primary_edges || s_.shadow_edges) BoundaryTerms(*top_, s_, p_, poll).add_gradient(grad_image, total);
+    std::vector<ParamSet> total;
+    for (int b = 0; b < B; ++b) {
+        ParamSet sum = p_[b].zeros();
+        for (int q = b * V * nb; q < (b + 1) * V * nb; ++q) sum.accumulate(partial[q]);  // fixed order: deterministic
+        // the image is b + sum W (A - b): every pixel's rgb has d/db = 1 before the samples' share
+        if (s_.channels.rgb == 0)
+            for (int v = 0; v < V; ++v) {
+                const double* g = grad_image + static_cast<size_t>(b * V + v) * per_image;
+                for (size_t q = 0; q < per_image; q += s_.channels.count)
+                    for (int ch = 0; ch < 3; ++ch) sum.background[ch] += g[q + ch];
+            }
+        total.push_back(std::move(sum));
+    }
+    if (s_.primary_edges || s_.shadow_edges || !s_.intersection_pairs.empty()) {
+        run_boundary(
+            [&](int b, int v, const BoundaryTerms& terms) {
+                terms.add_gradient(grad_image + static_cast<size_t>(b * V + v) * per_image, total[b]);
+            },
+            poll);
+    }
     return total;
 }
 
-EdgeCounts Integrator::edge_counts(const Poll& poll) const { return BoundaryTerms(*top_, s_, p_, poll).counts(); }
+std::vector<EdgeCounts> Integrator::edge_counts(const Poll& poll) const {
+    std::vector<EdgeCounts> out;
+    run_boundary([&](int, int, const BoundaryTerms& terms) { out.push_back(terms.counts()); }, poll);
+    return out;
+}
 
-std::vector<HitRecord> Integrator::records(const Poll& poll) const {
-    const int n = num_bands();
-    std::vector<std::vector<HitRecord>> per_band(n);
+std::vector<std::vector<HitRecord>> Integrator::records(const Poll& poll,
+                                                        std::vector<std::vector<size_t>>& band_start) const {
+    const int V = p_[0].num_views, nb = num_bands(), n = V * nb;  // element 0's tasks
+    std::vector<std::vector<HitRecord>> per_task(n);
     parallel_for(
-        n, s_.threads, [&](int band) { trace_band<true>(band, [&](const HitRecord& r) { per_band[band].push_back(r); }); },
+        n, s_.threads,
+        [&](int k) {
+            trace_band<true>(task(k), [&](const HitRecord& r, int, double, double) { per_task[k].push_back(r); },
+                             [](int, double, double) {});
+        },
         poll);
-    size_t total = 0;
-    for (const auto& v : per_band) total += v.size();
-    std::vector<HitRecord> out;
-    out.reserve(total);
-    for (const auto& v : per_band) out.insert(out.end(), v.begin(), v.end());
+    std::vector<std::vector<HitRecord>> out(V);
+    band_start.assign(V, {});
+    for (int k = 0; k < n; ++k) {
+        const int v = k / nb;
+        band_start[v].push_back(out[v].size());
+        out[v].insert(out[v].end(), per_task[k].begin(), per_task[k].end());
+    }
     return out;
 }
 
 int64_t Integrator::rays_only(const Poll& poll) const {
     // The rays of trace_packet, with shadow rays sent from the hit (org + t dir)
     // where the face looks toward the light; nothing else.
-    const int n = num_bands();
+    const int n = num_tasks();
     std::vector<int64_t> counts(n, 0);
-    const Mat3 Rc = p_.camera_R();
-    const Vec3 tc = p_.camera_t();
     parallel_for(
         n, s_.threads,
-        [&](int band) {
+        [&](int k) {
+            const Task t = task(k);
+            const SampleContext c = context(t.b, t.v);
+            const ParamSet& p = p_[t.b];
+            const TopLevel& top = *tops_[t.b];
             RTCIntersectContext ctx;
             rtcInitIntersectContext(&ctx);
             ctx.flags = RTC_INTERSECT_CONTEXT_FLAG_COHERENT;
-            for_each_packet(band, [&](const int* valid, const double* us, const double* vs) {
+            for_each_packet(t.band, [&](const int* valid, const double* us, const double* vs) {
                 RTCRayHit16 rh;
                 Vec3 dirs[16];
-                make_primary_packet(s_, Rc, tc, us, vs, rh, dirs);
-                for (int i = 0; i < 16; ++i) counts[band] += valid[i] ? 1 : 0;
-                rtcIntersect16(valid, top_->scene(), &ctx, &rh);
-                for (int l = 0; l < p_.num_lights; ++l) {
+                make_primary_packet(c, us, vs, rh, dirs);
+                for (int i = 0; i < 16; ++i) counts[k] += valid[i] ? 1 : 0;
+                rtcIntersect16(valid, top.scene(), &ctx, &rh);
+                for (int l = 0; l < p.num_lights; ++l) {
                     RTCRay16 sr;
                     alignas(64) int sv[16];
                     for (int i = 0; i < 16; ++i) {
                         sv[i] = 0;
                         if (!valid[i] || rh.hit.geomID[i] == RTC_INVALID_GEOMETRY_ID) continue;
-                        const Vec3 x = tc + double(rh.ray.tfar[i]) * dirs[i];
-                        Vec3 ng = mul(p_.mesh_R(int(rh.hit.instID[0][i])),
-                                      Vec3{rh.hit.Ng_x[i], rh.hit.Ng_y[i], rh.hit.Ng_z[i]});
+                        const Vec3 x = c.tc + double(rh.ray.tfar[i]) * dirs[i];
+                        const int m = static_cast<int>(rh.hit.instID[0][i]);
+                        Vec3 ng = mul(p.mesh_R(m), Vec3{rh.hit.Ng_x[i], rh.hit.Ng_y[i], rh.hit.Ng_z[i]});
                         if (dot(ng, dirs[i]) > 0) ng = -ng;
-                        if (!(dot(ng, p_.light_p(l) - x) > 0)) continue;
-                        const Vec3 o = shadow_origin(s_, int(rh.hit.instID[0][i]), x, (1.0 / length(ng)) * ng);
-                        set_shadow_lane(sr, i, o, p_.light_p(l) - o);
+                        ng = (1.0 / length(ng)) * ng;
+                        const ShadowRay r = shadow_ray(s_, p, m, l, x, ng, ng, x);
+                        if (!r.needed) continue;
+                        set_shadow_lane(sr, i, r.origin, r.dir, r.tnear, r.tfar);
                         sv[i] = -1;
-                        counts[band] += 1;
+                        counts[k] += 1;
                     }
                     RTCIntersectContext sctx;
                     rtcInitIntersectContext(&sctx);
-                    rtcOccluded16(sv, top_->scene(), &sctx, &sr);
+                    rtcOccluded16(sv, top.scene(), &sctx, &sr);
                 }
             });
         },
@@ -330,83 +503,160 @@ int64_t Integrator::rays_only(const Poll& poll) const {
 }
 
 namespace {
-// shade(): records in chunks of kRecordChunk (in band order); samples moved
-// away from their traced pose may land anywhere, so each chunk's strip spans
-// the rows its moved samples reach (a first pass finds them).
+// shade(): records in chunks of kRecordChunk (per view, in band order);
+// samples moved away from their traced pose may land anywhere, so each
+// chunk's strip spans the rows its moved samples reach (a first pass finds them).
 template <class Splat>
-std::vector<double> shade_splat(const std::vector<HitRecord>& recs, const Settings& s, const ParamSet& p,
-                                const double base[3], const Poll& poll, Splat&& splat) {
-    const int n = static_cast<int>((recs.size() + kRecordChunk - 1) / kRecordChunk);
+std::vector<double> shade_splat(const MeshList& meshes, const std::vector<std::vector<HitRecord>>& recs,
+                                const Settings& s, const ParamSet& p, const Appearance& look, int stride,
+                                const std::function<void(int, const double*, double*)>& base, const Poll& poll,
+                                Splat&& splat) {
+    struct Chunk {
+        int view;
+        size_t lo, hi;
+    };
+    std::vector<Chunk> chunks;
+    for (int v = 0; v < static_cast<int>(recs.size()); ++v)
+        for (size_t lo = 0; lo < recs[v].size(); lo += kRecordChunk)
+            chunks.push_back({v, lo, std::min(recs[v].size(), lo + kRecordChunk)});
+    const int n = static_cast<int>(chunks.size());
     std::vector<std::pair<int, int>> rows(n, {0, 0});
     const int reach = static_cast<int>(std::ceil(s.filter.radius)) + 1;
     parallel_for(
         n, s.threads,
-        [&](int chunk) {
-            const size_t lo = static_cast<size_t>(chunk) * kRecordChunk, hi = std::min(recs.size(), lo + kRecordChunk);
+        [&](int k) {
+            const SampleContext c(s, p, look, meshes, chunks[k].view);
             double vmin = INFINITY, vmax = -INFINITY;
-            for (size_t i = lo; i < hi; ++i) {
-                const SampleEval e = evaluate_sample(recs[i], s, p, false);
+            for (size_t i = chunks[k].lo; i < chunks[k].hi; ++i) {
+                const SampleEval e = evaluate_sample(recs[chunks[k].view][i], c, false);
                 if (!e.valid || !(std::fabs(e.proj.v) < 1e9)) continue;
                 vmin = std::min(vmin, e.proj.v);
                 vmax = std::max(vmax, e.proj.v);
             }
-            if (vmin <= vmax)
-                rows[chunk] = {static_cast<int>(std::max(-1.0, std::min<double>(s.intr.height, std::floor(vmin)))) - reach,
-                               static_cast<int>(std::max(-1.0, std::min<double>(s.intr.height, std::floor(vmax)))) + reach};
+            if (vmin <= vmax) {
+                const double top = std::max(-1.0, std::min<double>(s.height, std::floor(vmin)));
+                const double bottom = std::max(-1.0, std::min<double>(s.height, std::floor(vmax)));
+                rows[k] = {static_cast<int>(top) - reach, static_cast<int>(bottom) + reach};
+            }
         },
         poll);
-    // strips must be sorted by first row for the reduction: order the chunks so, keep their own order on ties
+    // within an image, strips sorted by first row (ties keep the chunks' order)
     std::vector<int> order(n);
     std::iota(order.begin(), order.end(), 0);
-    std::stable_sort(order.begin(), order.end(), [&](int a, int b) { return rows[a].first < rows[b].first; });
+    std::stable_sort(order.begin(), order.end(), [&](int a, int b) {
+        return chunks[a].view != chunks[b].view ? chunks[a].view < chunks[b].view : rows[a].first < rows[b].first;
+    });
     std::vector<std::pair<int, int>> sorted(n);
-    for (int k = 0; k < n; ++k) sorted[k] = rows[order[k]];
-    std::vector<double> img(static_cast<size_t>(s.intr.width) * s.intr.height * 3);
+    std::vector<int> image_of(n);
+    for (int k = 0; k < n; ++k) {
+        sorted[k] = rows[order[k]];
+        image_of[k] = chunks[order[k]].view;
+    }
+    const int V = static_cast<int>(recs.size());
+    std::vector<double> img(static_cast<size_t>(V) * s.width * s.height * stride);
     const double w = 1.0 / s.spp;
     splat_strips(
-        s, sorted, base,
+        s, V, stride, image_of, sorted, base,
         [&](int k, const ImageView& strip) {
-            const size_t lo = static_cast<size_t>(order[k]) * kRecordChunk, hi = std::min(recs.size(), lo + kRecordChunk);
-            for (size_t i = lo; i < hi; ++i) splat(recs[i], w, strip);
+            const Chunk& ch = chunks[order[k]];
+            const SampleContext c(s, p, look, meshes, ch.view);
+            for (size_t i = ch.lo; i < ch.hi; ++i) splat(recs[ch.view][i], c, w, strip);
         },
-        poll, ImageOut{img.data(), nullptr});
+        poll, img.data(), nullptr);
     return img;
 }
 }  // namespace
 
-std::vector<double> shade_image(const std::vector<HitRecord>& recs, const Settings& s, const ParamSet& p,
-                                const Poll& poll) {
-    return shade_splat(recs, s, p, s.background, poll, [&](const HitRecord& r, double w, const ImageView& strip) {
-        splat_primal(evaluate_sample(r, s, p, false), s, w, strip);
-    });
+std::vector<double> shade_image(const MeshList& meshes, const std::vector<std::vector<HitRecord>>& recs,
+                                const Settings& s, const ParamSet& p, const Appearance& look, const Poll& poll) {
+    const int C = s.channels.count;
+    return shade_splat(
+        meshes, recs, s, p, look, C,
+        [&](int v, const double*, double* px) {
+            const SampleContext c(s, p, look, meshes, v);
+            for (int ch = 0; ch < C; ++ch) px[ch] = c.background(ch);
+        },
+        poll,
+        [&](const HitRecord& r, const SampleContext& c, double w, const ImageView& strip) {
+            splat_primal(evaluate_sample(r, c, false), c, w, strip);
+        });
 }
 
-std::vector<double> shade_tangent(const std::vector<HitRecord>& recs, const Settings& s, const ParamSet& p,
-                                  const ParamSet& d, const Poll& poll) {
-    const double zero[3] = {0, 0, 0};
-    return shade_splat(recs, s, p, zero, poll, [&](const HitRecord& r, double w, const ImageView& strip) {
-        splat_tangent(evaluate_sample(r, s, p, false), r, s, p, d, w, strip);
-    });
+std::vector<double> shade_tangent(const MeshList& meshes, const std::vector<std::vector<HitRecord>>& recs,
+                                  const Settings& s, const ParamSet& p, const Appearance& look,
+                                  const std::vector<ParamSet>& d, const std::vector<const LookTangent*>& dl, int K,
+                                  const Poll& poll) {
+    const int C = s.channels.count, V = static_cast<int>(recs.size());
+    const size_t per_image = static_cast<size_t>(s.width) * s.height * C;
+    std::vector<double> out(static_cast<size_t>(K) * V * per_image);
+    for (int k0 = 0; k0 < K; k0 += kTangentsPerPass) {
+        const int Kp = std::min(kTangentsPerPass, K - k0);
+        ParamSet dk[kTangentsPerPass];
+        const LookTangent* lk[kTangentsPerPass];
+        for (int k = 0; k < Kp; ++k) {
+            dk[k] = d[k0 + k];
+            lk[k] = dl.empty() ? nullptr : dl[k0 + k];
+        }
+        const std::vector<double> pass = shade_splat(
+            meshes, recs, s, p, look, Kp * C,
+            [&](int, const double*, double* px) {
+                for (int k = 0; k < Kp; ++k)
+                    for (int ch = 0; ch < C; ++ch) px[k * C + ch] = (ch < 3 && s.channels.rgb == 0) ? dk[k].background[ch] : 0.0;
+            },
+            poll,
+            [&](const HitRecord& r, const SampleContext& c, double w, const ImageView& strip) {
+                splat_tangent(evaluate_sample(r, c, false), r, c, dk, lk, Kp, w, strip);
+            });
+        const size_t pixels = static_cast<size_t>(V) * s.width * s.height;
+        for (int k = 0; k < Kp; ++k)
+            for (size_t q = 0; q < pixels; ++q)
+                for (int ch = 0; ch < C; ++ch)
+                    out[(k0 + k) * V * per_image + q * C + ch] = pass[(q * Kp + k) * C + ch];
+    }
+    return out;
 }
 
-ParamSet shade_gradient(const std::vector<HitRecord>& recs, const Settings& s, const ParamSet& p,
-                        const double* grad_image, const Poll& poll) {
-    const int n = static_cast<int>((recs.size() + kRecordChunk - 1) / kRecordChunk);
-    std::vector<ParamSet> partial(n, zeros_like(p));
+ParamSet shade_gradient(const MeshList& meshes, const std::vector<std::vector<HitRecord>>& recs, const Settings& s,
+                        const ParamSet& p, const Appearance& look, const double* grad_image, const Poll& poll,
+                        AppearanceGrad* agrad) {
+    struct Chunk {
+        int view;
+        size_t lo, hi;
+    };
+    std::vector<Chunk> chunks;
+    for (int v = 0; v < static_cast<int>(recs.size()); ++v)
+        for (size_t lo = 0; lo < recs[v].size(); lo += kRecordChunk)
+            chunks.push_back({v, lo, std::min(recs[v].size(), lo + kRecordChunk)});
+    const int n = static_cast<int>(chunks.size());
+    std::vector<ParamSet> partial(n);
     const double w = 1.0 / s.spp;
+    const size_t per_image = static_cast<size_t>(s.width) * s.height * s.channels.count;
+    InOrder order;
     parallel_for(
         n, s.threads,
-        [&](int chunk) {
-            const size_t lo = static_cast<size_t>(chunk) * kRecordChunk;
-            const size_t hi = std::min(recs.size(), lo + kRecordChunk);
-            ParamSet acc = zeros_like(p);  // task-local, as in Integrator::gradient
-            for (size_t i = lo; i < hi; ++i)
-                accumulate_gradient(evaluate_sample(recs[i], s, p, false), recs[i], s, p, w, grad_image, acc);
-            partial[chunk] = std::move(acc);
+        [&](int k) {
+            const SampleContext c(s, p, look, meshes, chunks[k].view);
+            const double* g = grad_image + chunks[k].view * per_image;
+            ParamSet acc = p.zeros();  // task-local, as in Integrator::gradient
+            SparseGrad sparse;
+            try {
+                for (size_t i = chunks[k].lo; i < chunks[k].hi; ++i) {
+                    const HitRecord& r = recs[chunks[k].view][i];
+                    accumulate_gradient(evaluate_sample(r, c, false), r, c, w, g, acc, agrad ? &sparse : nullptr);
+                }
+                if (agrad) order.run(k, [&] { commit_sparse(sparse, *agrad); });
+            } catch (...) {
+                order.abort();
+                throw;
+            }
+            partial[k] = std::move(acc);
         },
         poll);
-    ParamSet total = zeros_like(p);
+    ParamSet total = p.zeros();
     for (const ParamSet& g : partial) total.accumulate(g);
+    if (s.channels.rgb == 0)
+        for (size_t q = 0; q < recs.size() * per_image; q += s.channels.count)
+            for (int ch = 0; ch < 3; ++ch) total.background[ch] += grad_image[q + ch];
     return total;
 }
 

@@ -59,6 +59,35 @@ class Poll {
     mutable std::exception_ptr error_;
 };
 
+// Lets tasks 0, 1, 2, ... each run one step in task order (adding their part
+// to a shared sum, say) while the rest of their work runs in parallel: a
+// deterministic reduction without a buffer per task. Tasks are claimed in
+// increasing order, so the one a waiter waits for is always running.
+class InOrder {
+  public:
+    template <class F>
+    void run(int k, F&& f) {
+        std::unique_lock<std::mutex> lock(mutex_);
+        cv_.wait(lock, [&] { return next_ == k || aborted_; });
+        if (aborted_) return;
+        f();
+        ++next_;
+        cv_.notify_all();
+    }
+    // A task failed: let the others go (their result is discarded with the error).
+    void abort() {
+        std::lock_guard<std::mutex> lock(mutex_);
+        aborted_ = true;
+        cv_.notify_all();
+    }
+
+  private:
+    std::mutex mutex_;
+    std::condition_variable cv_;
+    int next_ = 0;
+    bool aborted_ = false;
+};
+
 inline int resolve_threads(int requested) {
     if (requested > 0) return requested;
     return std::max(1u, std::thread::hardware_concurrency());

@@ -30,16 +30,16 @@ inline void set_hit_lane(RTCRayHit16& rh, int i, const Vec3& o, const Vec3& dir)
     rh.hit.instID[0][i] = RTC_INVALID_GEOMETRY_ID;
 }
 
-// A shadow ray from o toward the light at o + dir, stopping just short of it.
-inline void set_shadow_lane(RTCRay16& sr, int i, const Vec3& o, const Vec3& dir) {
+// A shadow ray from o along dir for t in (tnear, tfar) (a point light's stops just short of it).
+inline void set_shadow_lane(RTCRay16& sr, int i, const Vec3& o, const Vec3& dir, float tnear, float tfar) {
     sr.org_x[i] = static_cast<float>(o.x);
     sr.org_y[i] = static_cast<float>(o.y);
     sr.org_z[i] = static_cast<float>(o.z);
     sr.dir_x[i] = static_cast<float>(dir.x);
     sr.dir_y[i] = static_cast<float>(dir.y);
     sr.dir_z[i] = static_cast<float>(dir.z);
-    sr.tnear[i] = 0.0f;
-    sr.tfar[i] = kShadowRayEnd;
+    sr.tnear[i] = tnear;
+    sr.tfar[i] = tfar;
     sr.time[i] = 0.0f;
     sr.mask[i] = 0xFFFFFFFFu;
     sr.id[i] = i;

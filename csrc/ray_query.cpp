@@ -13,6 +13,7 @@ RayHits intersect_rays(const TopLevel& scene, const double* org, const double* d
     out.t.assign(n, std::numeric_limits<double>::infinity());
     out.mesh.assign(n, -1);
     out.face.assign(n, -1);
+    out.bary.assign(2 * n, 0.0);
     const int64_t packets = (n + 15) / 16;
     constexpr int64_t kPacketsPerTask = 256;
     const int tasks = static_cast<int>((packets + kPacketsPerTask - 1) / kPacketsPerTask);
@@ -39,6 +40,8 @@ RayHits intersect_rays(const TopLevel& scene, const double* org, const double* d
                     out.t[r] = rh.ray.tfar[i];
                     out.mesh[r] = static_cast<int32_t>(rh.hit.instID[0][i]);
                     out.face[r] = static_cast<int32_t>(rh.hit.primID[i]);
+                    out.bary[2 * r] = rh.hit.u[i];
+                    out.bary[2 * r + 1] = rh.hit.v[i];
                 }
             }
         },

@@ -1,14 +1,21 @@
-// One sample of the estimator of METHOD.md section 3, and its three modes:
-//   primal   R_j  = w * W_j(pi(x)) * (L(x) - b) * J_A(x) / J_A(x0)
-//   reverse  sum over pixels/channels of g_j * dR_j/dparams
-//   forward  dR_j along a tangent of the parameters
+// One sample of the estimator of METHOD.md sections 3 and 6, and its three modes:
+//   primal   R_jc = w * W_j(pi(x)) * (A_c(x) - b_c) * J_A(x) / J_A(x0)
+//   reverse  sum over pixels/channels of g_jc * dR_jc/dparams
+//   forward  dR_jc along K tangents of the parameters at once
+// A_c are the channels a render makes (rgb radiance, mask, depth, normal, uv).
 // x moves rigidly with its mesh (and inversely with the camera); visibility
-// is held at its traced value. All formulas live here and in camera.h /
-// shading.h; the integrator only decides where samples come from.
+// and the surface coordinates (face, barycentrics: uv, colours, smooth
+// normals) are held at their traced values. All formulas live here and in
+// camera.h / shading.h / appearance.h; the integrator only decides where
+// samples come from.
 #pragma once
 #include <cmath>
+#include <memory>
+#include <vector>
 
+#include "appearance.h"
 #include "camera.h"
+#include "embree_scene.h"
 #include "filter.h"
 #include "linalg.h"
 #include "params.h"
@@ -17,41 +24,102 @@
 
 namespace tigd {
 
-constexpr double kInvPi = 0.31830988618379067154;
+using MeshList = std::vector<std::shared_ptr<MeshBVH>>;
+
+// Everything a sample is evaluated against: one batch element seen by one view.
+struct SampleContext {
+    const Settings& s;
+    const ParamSet& p;
+    const Appearance& look;
+    const MeshList& meshes;
+    int view;
+    Intrinsics intr;
+    Mat3 Rc;
+    Vec3 tc;
+    SampleContext(const Settings& s_, const ParamSet& p_, const Appearance& look_, const MeshList& meshes_, int view_)
+        : s(s_), p(p_), look(look_), meshes(meshes_), view(view_), intr(p_.intrinsics(view_, s_.width, s_.height)),
+          Rc(p_.camera_R(view_)), tc(p_.camera_t(view_)) {}
+    double background(int c) const { return c < 3 && s.channels.rgb == 0 ? p.background[c] : 0.0; }
+};
 
 // A traced sample placed at the parameters being evaluated.
 struct SampleEval {
     bool valid = false;
-    Vec3 y;       // x_rest - pivot
-    Vec3 xw, nw;  // world
-    Vec3 xc, nc;  // camera frame
+    Vec3 y;         // x_rest - pivot
+    Vec3 xw, nw;    // world point and geometric normal
+    Vec3 xc, nc;    // camera frame
+    Vec3 ns_rest, ns_w;  // shading normal (smooth or the geometric one), facing the camera
     Projection proj;
     double jr = 0;  // J_A / J_A at trace time
-    double L[3] = {0, 0, 0};
+    double base[3] = {1, 1, 1};  // texture, vertex or face colour (1 without)
+    double S[3] = {0, 0, 0};     // sum over the visible lights of I_l g_l: radiance = albedo * base * S
+    double uv[2] = {0, 0};
+    double value[Channels::kMax] = {};
 };
+
+inline double albedo_of(const SampleContext& c, int m, int ch) { return c.p.albedo[3 * m + ch]; }
 
 // `at_trace_pose`: p is the pose the sample was traced at (render), so
 // J_A / J_A0 = 1 without computing either.
-inline SampleEval evaluate_sample(const HitRecord& r, const Settings& s, const ParamSet& p, bool at_trace_pose) {
+inline SampleEval evaluate_sample(const HitRecord& r, const SampleContext& c, bool at_trace_pose) {
     SampleEval e;
+    const Settings& s = c.s;
     const int m = r.mesh;
+    const MeshLook& look = c.look.of(m);
     const Vec3 pivot = ParamSet::load_vec(&s.pivots[3 * m]);
+    const Mat3 R = c.p.mesh_R(m);
     e.y = r.x_rest - pivot;
-    e.xw = mul(p.mesh_R(m), e.y) + pivot + p.mesh_t(m);
-    e.nw = mul(p.mesh_R(m), r.n_rest);
-    const Mat3 Rc = p.camera_R();
-    e.xc = mul_t(Rc, e.xw - p.camera_t());
-    e.nc = mul_t(Rc, e.nw);
-    e.proj = project(s.intr, e.xc, e.nc, s.grazing_cos);
+    e.xw = mul(R, e.y) + pivot + c.p.mesh_t(m);
+    e.nw = mul(R, r.n_rest);
+    e.xc = mul_t(c.Rc, e.xw - c.tc);
+    e.nc = mul_t(c.Rc, e.nw);
+    e.proj = project(c.intr, e.xc, e.nc, s.grazing_cos);
     if (!e.proj.valid) return e;
-    e.jr = at_trace_pose ? 1.0 : std::exp(log_area_jacobian(s.intr, e.xc, e.nc, e.proj, s.grazing_cos) - r.logJ0);
+    e.jr = at_trace_pose ? 1.0 : std::exp(log_area_jacobian(c.intr, e.xc, e.nc, e.proj, s.grazing_cos) - r.logJ0);
     if (!std::isfinite(e.jr)) return e;
     e.valid = true;
-    for (int l = 0; l < p.num_lights; ++l) {
-        if (!((r.visible >> l) & 1u)) continue;
-        const double g = point_light_term(e.xw, e.nw, p.light_p(l), s.light_rmin(m)).g;
-        for (int c = 0; c < 3; ++c) e.L[c] += p.albedo[3 * m + c] * kInvPi * p.light_I[3 * l + c] * g;
+    e.ns_rest = r.n_rest;
+    if (look.smooth()) {
+        double n[3];
+        corner_lerp(look.corner_normal, 3, r.face, r.b1, r.b2, n);
+        Vec3 ns{n[0], n[1], n[2]};
+        const double len = length(ns);
+        if (len > 0) {
+            ns = (1.0 / len) * ns;
+            e.ns_rest = dot(ns, r.n_rest) < 0 ? -ns : ns;  // two-sided, like the geometric normal
+        }
     }
+    e.ns_w = look.smooth() ? mul(R, e.ns_rest) : e.nw;
+    if (look.corner_uv) corner_lerp(look.corner_uv, 2, r.face, r.b1, r.b2, e.uv);
+    if (look.textured()) {
+        const TexelTaps t = texel_taps(look, e.uv[0], e.uv[1]);
+        for (int ch = 0; ch < 3; ++ch) e.base[ch] = 0;
+        for (int k = 0; k < t.count; ++k)
+            for (int ch = 0; ch < 3; ++ch) e.base[ch] += t.w[k] * look.texture[3 * t.index[k] + ch];
+    } else if (look.vertex_color) {
+        const uint32_t* fv = c.meshes[m]->face(r.face);
+        const double b[3] = {1.0 - r.b1 - r.b2, r.b1, r.b2};
+        for (int ch = 0; ch < 3; ++ch)
+            e.base[ch] = b[0] * look.vertex_color[3 * fv[0] + ch] + b[1] * look.vertex_color[3 * fv[1] + ch] +
+                         b[2] * look.vertex_color[3 * fv[2] + ch];
+    } else if (look.face_color) {
+        for (int ch = 0; ch < 3; ++ch) e.base[ch] = look.face_color[3 * static_cast<size_t>(r.face) + ch];
+    }
+    const Channels& chn = s.channels;
+    if (chn.rgb >= 0) {
+        for (int l = 0; l < c.p.num_lights; ++l) {
+            if (!((r.visible >> l) & 1u)) continue;
+            const double g = light_term(s.light_kind[l], e.xw, e.ns_w, c.p.light_v(l), s.light_rmin(m)).g;
+            for (int ch = 0; ch < 3; ++ch) e.S[ch] += c.p.light_I[3 * l + ch] * g;
+        }
+        for (int ch = 0; ch < 3; ++ch) e.value[chn.rgb + ch] = albedo_of(c, m, ch) * e.base[ch] * e.S[ch];
+    }
+    if (chn.mask >= 0) e.value[chn.mask] = 1.0;
+    if (chn.depth >= 0) e.value[chn.depth] = e.xc.z;
+    if (chn.normal >= 0)
+        for (int k = 0; k < 3; ++k) e.value[chn.normal + k] = e.ns_w[k];
+    if (chn.uv >= 0)
+        for (int k = 0; k < 2; ++k) e.value[chn.uv + k] = e.uv[k];
     return e;
 }
 
@@ -59,15 +127,16 @@ inline SampleEval evaluate_sample(const HitRecord& r, const Settings& s, const P
 struct Footprint {
     FilterTaps x, y;
     Footprint(const Filter& f, double u, double v) { x.compute(f, u); y.compute(f, v); }
-    Footprint(const Filter& f, const Projection& p) : Footprint(f, p.u, p.v) {}
 };
 
-// Rows [row0, row1) of an RGB image of width `width` (a whole image, or the
-// private strip of one band of samples).
+// Rows [row0, row1) of an image of width `width` with `stride` values a
+// pixel (a whole image, or the private strip of one band of samples).
 struct ImageView {
     double* data;
-    int width, row0, row1;
-    double* pixel(int row, int col) const { return data + 3 * (static_cast<size_t>(row - row0) * width + col); }
+    int width, row0, row1, stride;
+    double* pixel(int row, int col) const {
+        return data + static_cast<size_t>(stride) * (static_cast<size_t>(row - row0) * width + col);
+    }
 };
 
 // Calls f(row, col, w, dw/du, dw/dv) for every pixel of the footprint with
@@ -85,101 +154,201 @@ inline void for_each_tap(const Footprint& fp, int row0, int row1, int width, F&&
     }
 }
 
-// Adds W_j * value_c to every pixel j of `img` the filter reaches.
-inline void splat_rgb(const Footprint& fp, const double value[3], const ImageView& img) {
+// Adds W_j * value[c] to every pixel j of `img` the filter reaches (img.stride values).
+inline void splat_values(const Footprint& fp, const double* value, const ImageView& img) {
     for_each_tap(fp, img.row0, img.row1, img.width, [&](int row, int col, double w, double, double) {
         double* px = img.pixel(row, col);
-        for (int c = 0; c < 3; ++c) px[c] += w * value[c];
+        for (int c = 0; c < img.stride; ++c) px[c] += w * value[c];
     });
 }
 
-inline void splat_primal(const SampleEval& e, const Settings& s, double weight, const ImageView& img) {
-    if (!e.valid) return;
-    double value[3];
-    for (int c = 0; c < 3; ++c) value[c] = weight * e.jr * (e.L[c] - s.background[c]);
-    splat_rgb(Footprint(s.filter, e.proj), value, img);
+// G_c = sum_j grad[j, c] W_j and, when wanted, its derivatives along u and v.
+struct Gathered {
+    double G[Channels::kMax] = {}, Gu[Channels::kMax] = {}, Gv[Channels::kMax] = {};
+};
+inline Gathered gather(const Footprint& fp, const double* grad_image, int width, int height, int C, bool slopes) {
+    Gathered out;
+    for_each_tap(fp, 0, height, width, [&](int row, int col, double w, double wu, double wv) {
+        const double* g = grad_image + static_cast<size_t>(C) * (static_cast<size_t>(row) * width + col);
+        for (int c = 0; c < C; ++c) {
+            out.G[c] += g[c] * w;
+            if (slopes) { out.Gu[c] += g[c] * wu; out.Gv[c] += g[c] * wv; }
+        }
+    });
+    return out;
 }
 
-// Reverse mode: out += d/dparams of sum_j,c grad_img[j,c] * R_j,c for this sample.
-inline void accumulate_gradient(const SampleEval& e, const HitRecord& r, const Settings& s, const ParamSet& p,
-                                double weight, const double* grad_img, ParamSet& out) {
+inline void splat_primal(const SampleEval& e, const SampleContext& c, double weight, const ImageView& img) {
     if (!e.valid) return;
-    const int W = s.intr.width, H = s.intr.height, m = r.mesh;
-    const Footprint fp(s.filter, e.proj);
-    // G_c = sum_j g_jc W_j and its derivative with respect to the image position
-    double G[3] = {0, 0, 0}, Gu[3] = {0, 0, 0}, Gv[3] = {0, 0, 0};
-    for_each_tap(fp, 0, H, W, [&](int row, int col, double w, double wu, double wv) {
-        const double* g = grad_img + 3 * (static_cast<size_t>(row) * W + col);
-        for (int c = 0; c < 3; ++c) { G[c] += g[c] * w; Gu[c] += g[c] * wu; Gv[c] += g[c] * wv; }
-    });
+    double value[Channels::kMax];
+    for (int ch = 0; ch < img.stride; ++ch) value[ch] = weight * e.jr * (e.value[ch] - c.background(ch));
+    splat_values(Footprint(c.s.filter, e.proj.u, e.proj.v), value, img);
+}
+
+// Gradients of the arrays behind textures and vertex colours: one band's
+// contributions in sample order, added to the dense buffers in band order
+// (deterministic on any thread count). target = 2 * mesh + (0 texture, 1 vertex colours).
+struct SparseGrad {
+    struct Entry {
+        uint32_t target, index;
+        double v[3];
+    };
+    std::vector<Entry> entries;
+    void add(uint32_t target, uint32_t index, const double v[3]) { entries.push_back({target, index, {v[0], v[1], v[2]}}); }
+};
+
+// Reverse mode: out += d/dparams of sum_j,c grad_img[j,c] * R_j,c for this
+// sample (grad_img has the render's channels per pixel); texel and vertex
+// colour gradients go to `sparse`.
+inline void accumulate_gradient(const SampleEval& e, const HitRecord& r, const SampleContext& c, double weight,
+                                const double* grad_img, ParamSet& out, SparseGrad* sparse) {
+    if (!e.valid) return;
+    const Settings& s = c.s;
+    const Channels& chn = s.channels;
+    const int C = chn.count, m = r.mesh, v = c.view;
+    const Gathered g = gather(Footprint(s.filter, e.proj.u, e.proj.v), grad_img, s.width, s.height, C, true);
     const double k = weight * e.jr;
-    double A[3], total = 0, ds_du = 0, ds_dv = 0;  // A_c = d s / d L_c
-    for (int c = 0; c < 3; ++c) {
-        const double lmb = e.L[c] - s.background[c];
-        A[c] = k * G[c];
-        total += A[c] * lmb;
-        ds_du += k * Gu[c] * lmb;
-        ds_dv += k * Gv[c] * lmb;
+    double A[Channels::kMax], total = 0, ds_du = 0, ds_dv = 0;  // A_c = d s / d value_c
+    for (int ch = 0; ch < C; ++ch) {
+        const double vmb = e.value[ch] - c.background(ch);
+        A[ch] = k * g.G[ch];
+        total += A[ch] * vmb;
+        ds_du += k * g.Gu[ch] * vmb;
+        ds_dv += k * g.Gv[ch] * vmb;
     }
-    if (total == 0 && ds_du == 0 && ds_dv == 0 && A[0] == 0 && A[1] == 0 && A[2] == 0) return;
+    if (chn.rgb == 0)
+        for (int ch = 0; ch < 3; ++ch) out.background[ch] -= A[ch];  // the image is b + sum W (L - b)
+    if (!s.wants_grad(m)) return;  // a static mesh seen by a static camera: nothing else depends on it
+    if (total == 0 && ds_du == 0 && ds_dv == 0) {
+        bool any = false;
+        for (int ch = 0; ch < C; ++ch) any |= A[ch] != 0;
+        if (!any) return;
+    }
     const Projection& pr = e.proj;
     // filter motion (through d pi / d x) and area change (through d log J_A)
     Vec3 ds_dxc{ds_du * pr.du[0] + ds_dv * pr.dv[0], ds_du * pr.du[1] + ds_dv * pr.dv[1],
                 ds_du * pr.du[2] + ds_dv * pr.dv[2]};
     ds_dxc += total * pr.dlogJ_dx;
     const Vec3 ds_dnc = total * pr.dlogJ_dn;
-    // shading motion
-    Vec3 ds_dxw, ds_dnw;
-    for (int l = 0; l < p.num_lights; ++l) {
-        if (!((r.visible >> l) & 1u)) continue;
-        const LightTerm lt = point_light_term(e.xw, e.nw, p.light_p(l), s.light_rmin(m));
-        if (lt.g == 0) continue;
-        double kl = 0;
-        for (int c = 0; c < 3; ++c) {
-            const double a = p.albedo[3 * m + c], I = p.light_I[3 * l + c];
-            kl += A[c] * a * kInvPi * I;
-            out.light_I[3 * l + c] += A[c] * a * kInvPi * lt.g;
-            out.albedo[3 * m + c] += A[c] * kInvPi * I * lt.g;
+    // intrinsics: u = fx x/z + cx, v = fy y/z + cy, J_A ~ fx fy
+    const double iz = 1.0 / e.xc.z;
+    out.intr[4 * v + 0] += ds_du * e.xc.x * iz + total / c.intr.fx;
+    out.intr[4 * v + 1] += ds_dv * e.xc.y * iz + total / c.intr.fy;
+    out.intr[4 * v + 2] += ds_du;
+    out.intr[4 * v + 3] += ds_dv;
+    Vec3 ds_dxw, ds_dns;
+    if (chn.depth >= 0) ds_dxc.z += A[chn.depth];
+    if (chn.normal >= 0) ds_dns += Vec3{A[chn.normal], A[chn.normal + 1], A[chn.normal + 2]};
+    if (chn.rgb == 0) {
+        const MeshLook& look = c.look.of(m);
+        double rho[3];
+        for (int ch = 0; ch < 3; ++ch) rho[ch] = albedo_of(c, m, ch) * e.base[ch];
+        for (int l = 0; l < c.p.num_lights; ++l) {
+            if (!((r.visible >> l) & 1u)) continue;
+            const LightTerm lt = light_term(s.light_kind[l], e.xw, e.ns_w, c.p.light_v(l), s.light_rmin(m));
+            if (lt.g == 0) continue;
+            double kl = 0;
+            for (int ch = 0; ch < 3; ++ch) {
+                kl += A[ch] * rho[ch] * c.p.light_I[3 * l + ch];
+                out.light_I[3 * l + ch] += A[ch] * rho[ch] * lt.g;
+            }
+            ds_dxw += kl * lt.dg_dx;
+            ds_dns += kl * lt.dg_dn;
+            for (int i = 0; i < 3; ++i) out.light_vec[3 * l + i] += kl * lt.dg_dvec[i];
         }
-        ds_dxw += kl * lt.dg_dx;
-        ds_dnw += kl * lt.dg_dn;
-        for (int i = 0; i < 3; ++i) out.light_pos[3 * l + i] -= kl * lt.dg_dx[i];
+        for (int ch = 0; ch < 3; ++ch) out.albedo[3 * m + ch] += A[ch] * e.base[ch] * e.S[ch];
+        if (sparse && look.textured() && look.grad_texture) {
+            const TexelTaps t = texel_taps(look, e.uv[0], e.uv[1]);
+            for (int q = 0; q < t.count; ++q) {
+                double d[3];
+                for (int ch = 0; ch < 3; ++ch) d[ch] = A[ch] * albedo_of(c, m, ch) * e.S[ch] * t.w[q];
+                sparse->add(2 * m, t.index[q], d);
+            }
+        } else if (sparse && look.vertex_color && look.grad_vertex_color) {
+            const uint32_t* fv = c.meshes[m]->face(r.face);
+            const double b[3] = {1.0 - r.b1 - r.b2, r.b1, r.b2};
+            for (int q = 0; q < 3; ++q) {
+                double d[3];
+                for (int ch = 0; ch < 3; ++ch) d[ch] = A[ch] * albedo_of(c, m, ch) * e.S[ch] * b[q];
+                sparse->add(2 * m + 1, fv[q], d);
+            }
+        }
     }
-    add_motion_gradient(p, m, e.y, r.n_rest, e.xw, e.nw, ds_dxw, ds_dnw, ds_dxc, ds_dnc, out);
+    add_motion_gradient(c.p, v, m, e.y, r.n_rest, e.xw, e.nw, ds_dxw, Vec3{}, ds_dxc, ds_dnc, out);
+    add_outer_to(out.R, m, ds_dns, e.ns_rest);  // the shading normal turns with the mesh
 }
 
-// Forward mode: img += dR_j along the parameter tangent `d`.
-inline void splat_tangent(const SampleEval& e, const HitRecord& r, const Settings& s, const ParamSet& p,
-                          const ParamSet& d, double weight, const ImageView& img) {
+// Tangents of the appearance arrays along one direction (null: not moving).
+struct LookTangent {
+    std::vector<const double*> texture, vertex_color;  // per mesh
+};
+
+// Forward mode: img (K * C values a pixel) += dR_jc along each of the K
+// parameter tangents d[k] (and appearance tangents dl[k], may be null).
+inline void splat_tangent(const SampleEval& e, const HitRecord& r, const SampleContext& c, const ParamSet* d,
+                          const LookTangent* const* dl, int K, double weight, const ImageView& img) {
     if (!e.valid) return;
-    const int m = r.mesh;
-    const PointMotion mo = point_motion(p, d, m, e.y, r.n_rest, e.xw, e.nw);
-    const Vec3 &dxw = mo.dxw, &dnw = mo.dnw, &dxc = mo.dxc, &dnc = mo.dnc;
+    const Settings& s = c.s;
+    const Channels& chn = s.channels;
+    const int C = chn.count, m = r.mesh, v = c.view;
+    constexpr int kMaxK = 16;
+    double du[kMaxK], dv[kMaxK], dlogJ[kMaxK], dval[kMaxK][Channels::kMax];
     const Projection& pr = e.proj;
-    const double du = pr.du[0] * dxc.x + pr.du[1] * dxc.y + pr.du[2] * dxc.z;
-    const double dv = pr.dv[0] * dxc.x + pr.dv[1] * dxc.y + pr.dv[2] * dxc.z;
-    const double dlogJ = dot(pr.dlogJ_dx, dxc) + dot(pr.dlogJ_dn, dnc);
-    double dL[3] = {0, 0, 0};
-    for (int l = 0; l < p.num_lights; ++l) {
-        if (!((r.visible >> l) & 1u)) continue;
-        const LightTerm lt = point_light_term(e.xw, e.nw, p.light_p(l), s.light_rmin(m));
-        if (lt.g == 0) continue;
-        const double dg = dot(lt.dg_dx, dxw - d.light_p(l)) + dot(lt.dg_dn, dnw);
-        for (int c = 0; c < 3; ++c) {
-            const double a = p.albedo[3 * m + c], I = p.light_I[3 * l + c];
-            dL[c] += kInvPi * (d.albedo[3 * m + c] * I * lt.g + a * d.light_I[3 * l + c] * lt.g + a * I * dg);
+    const double iz = 1.0 / e.xc.z;
+    const MeshLook& look = c.look.of(m);
+    double vmb[Channels::kMax];
+    for (int ch = 0; ch < C; ++ch) vmb[ch] = e.value[ch] - c.background(ch);
+    for (int k = 0; k < K; ++k) {
+        const ParamSet& dk = d[k];
+        const PointMotion mo = point_motion(c.p, dk, v, m, e.y, r.n_rest, e.xw, e.nw);
+        const Vec3 &dxc = mo.dxc, &dnc = mo.dnc;
+        const double* di = &dk.intr[4 * v];
+        du[k] = pr.du[0] * dxc.x + pr.du[1] * dxc.y + pr.du[2] * dxc.z + di[0] * e.xc.x * iz + di[2];
+        dv[k] = pr.dv[0] * dxc.x + pr.dv[1] * dxc.y + pr.dv[2] * dxc.z + di[1] * e.xc.y * iz + di[3];
+        dlogJ[k] = dot(pr.dlogJ_dx, dxc) + dot(pr.dlogJ_dn, dnc) + di[0] / c.intr.fx + di[1] / c.intr.fy;
+        for (int ch = 0; ch < C; ++ch) dval[k][ch] = 0;
+        const Vec3 dns = mul(dk.mesh_R(m), e.ns_rest);
+        if (chn.rgb == 0) {
+            double dbase[3] = {0, 0, 0};
+            const LookTangent* t = dl ? dl[k] : nullptr;
+            if (t && look.textured() && t->texture[m]) {
+                const TexelTaps tt = texel_taps(look, e.uv[0], e.uv[1]);
+                for (int q = 0; q < tt.count; ++q)
+                    for (int ch = 0; ch < 3; ++ch) dbase[ch] += tt.w[q] * t->texture[m][3 * tt.index[q] + ch];
+            } else if (t && !look.textured() && look.vertex_color && t->vertex_color[m]) {
+                const uint32_t* fv = c.meshes[m]->face(r.face);
+                const double b[3] = {1.0 - r.b1 - r.b2, r.b1, r.b2};
+                for (int q = 0; q < 3; ++q)
+                    for (int ch = 0; ch < 3; ++ch) dbase[ch] += b[q] * t->vertex_color[m][3 * fv[q] + ch];
+            }
+            for (int l = 0; l < c.p.num_lights; ++l) {
+                if (!((r.visible >> l) & 1u)) continue;
+                const LightTerm lt = light_term(s.light_kind[l], e.xw, e.ns_w, c.p.light_v(l), s.light_rmin(m));
+                if (lt.g == 0) continue;
+                const double dg = dot(lt.dg_dx, mo.dxw) + dot(lt.dg_dn, dns) + dot(lt.dg_dvec, dk.light_v(l));
+                for (int ch = 0; ch < 3; ++ch) {
+                    const double a = albedo_of(c, m, ch), I = c.p.light_I[3 * l + ch];
+                    dval[k][ch] += (dk.albedo[3 * m + ch] * e.base[ch] + a * dbase[ch]) * I * lt.g +
+                                   a * e.base[ch] * (dk.light_I[3 * l + ch] * lt.g + I * dg);
+                }
+            }
+            for (int ch = 0; ch < 3; ++ch) dval[k][ch] -= dk.background[ch];
         }
+        if (chn.depth >= 0) dval[k][chn.depth] = dxc.z;
+        if (chn.normal >= 0)
+            for (int q = 0; q < 3; ++q) dval[k][chn.normal + q] = dns[q];
     }
-    const Footprint fp(s.filter, pr);
-    const double k = weight * e.jr;
-    for_each_tap(fp, img.row0, img.row1, img.width, [&](int row, int col, double w, double wu, double wv) {
-        const double dw = wu * du + wv * dv;
-        double* px = img.pixel(row, col);
-        for (int c = 0; c < 3; ++c) {
-            const double lmb = e.L[c] - s.background[c];
-            px[c] += k * (dw * lmb + w * dL[c] + w * lmb * dlogJ);
-        }
-    });
+    const double kw = weight * e.jr;
+    for_each_tap(Footprint(s.filter, pr.u, pr.v), img.row0, img.row1, img.width,
+                 [&](int row, int col, double w, double wu, double wv) {
+                     double* px = img.pixel(row, col);
+                     for (int k = 0; k < K; ++k) {
+                         const double dw = wu * du[k] + wv * dv[k];
+                         double* pk = px + k * C;
+                         for (int ch = 0; ch < C; ++ch)
+                             pk[ch] += kw * (dw * vmb[ch] + w * dval[k][ch] + w * vmb[ch] * dlogJ[k]);
+                     }
+                 });
 }
 
 }  // namespace tigd

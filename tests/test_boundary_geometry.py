@@ -63,7 +63,7 @@ def test_unwelded_mesh_gets_the_terms_cost_and_gradient_of_the_welded_one():
     sc = scenes.sphere_floor(SIZE)
     loose = [scenes.unwelded(sc.meshes[0]), scenes.unwelded(sc.meshes[1])]
     p = {"translation": torch.zeros(2, 3)}
-    welded_e, loose_e = (torchigd.explain(m, sc.cam, p, sc.lights) for m in (sc.meshes, loose))
+    welded_e, loose_e = (torchigd.explain(m, sc.cam, p, lights=sc.lights, wrt="translation") for m in (sc.meshes, loose))
     assert welded_e.terms == loose_e.terms
     for k in ("primary_edges", "primary_samples", "shadow_edges", "shadow_samples"):
         assert loose_e.edges[k] == welded_e.edges[k], k  # the same work, so the same cost
@@ -78,19 +78,19 @@ def test_coincident_copies_in_two_meshes_count_once():
     q = scenes.quad((0, 0, 0), (0.3, 0, 0), (0, 0.3, 0))
     copy = torchigd.Mesh(q.vertices.copy(), q.faces[:, ::-1].copy())
     cam = scenes._camera(32)
-    one = torchigd.explain([q, scenes.wall()], cam, {"translation": torch.zeros(2, 3)}, [], terms="primary")
-    two = torchigd.explain([q, copy, scenes.wall()], cam, {"translation": torch.zeros(3, 3)}, [], terms="primary")
+    one = torchigd.explain([q, scenes.wall()], cam, {"translation": torch.zeros(2, 3)}, terms="primary")
+    two = torchigd.explain([q, copy, scenes.wall()], cam, {"translation": torch.zeros(3, 3)}, terms="primary")
     assert two.edges["primary_edges"] == one.edges["primary_edges"]
 
 
 def test_explain_reports_meshes_passing_through_each_other():
     sc = scenes.sunk_sphere(32)
-    e = torchigd.explain(sc.meshes, sc.cam, {"translation": torch.zeros(2, 3)}, sc.lights)
+    e = torchigd.explain(sc.meshes, sc.cam, {"translation": torch.zeros(2, 3)}, lights=sc.lights, wrt="translation")
     assert any("pass through each other" in r for r in e.reasons)
     assert e.edges["intersection_segments"] > 0 and e.edges["intersection_kept"] > 0
     assert "intersections:" in str(e)
     apart = scenes.sphere_floor(32)  # resting above the floor: boxes apart, nothing sampled
-    e2 = torchigd.explain(apart.meshes, apart.cam, {"translation": torch.zeros(2, 3)}, apart.lights)
+    e2 = torchigd.explain(apart.meshes, apart.cam, {"translation": torch.zeros(2, 3)}, lights=apart.lights, wrt="translation")
     assert not any("pass through" in r for r in e2.reasons) and e2.edges["intersection_segments"] == 0
 
 

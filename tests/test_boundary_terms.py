@@ -125,14 +125,14 @@ def test_auto_uses_no_boundary_term_where_none_is_needed():
     auto, interior = _gradients(scene, terms="auto"), _gradients(scene, terms="interior")
     for k in auto:
         assert torch.equal(auto[k], interior[k]), k
-    e = torchigd.explain(s, cam, {"translation": torch.zeros(3)}, light)
+    e = torchigd.explain(s, cam, {"translation": torch.zeros(3)}, lights=light, wrt="translation")
     assert e.terms == ["interior"]
     assert any("only the constant background" in r for r in e.reasons)
 
 
 def test_explain_reports_the_terms_and_why():
     sc = scenes.bunny_wall(32)
-    e = torchigd.explain(sc.meshes, sc.cam, {"translation": torch.zeros(2, 3)}, sc.lights)
+    e = torchigd.explain(sc.meshes, sc.cam, {"translation": torch.zeros(2, 3)}, lights=sc.lights, wrt="translation")
     assert e.terms == ["interior", "primary", "shadow"]
     assert any("mesh 0 can hide mesh 1 in the view" in r for r in e.reasons)
     assert not any("mesh 1 can hide mesh 0" in r for r in e.reasons)  # the bunny is on the camera's side of the wall
@@ -141,22 +141,22 @@ def test_explain_reports_the_terms_and_why():
     assert any("mesh 0 is not convex" in r for r in e.reasons)
     assert e.edges["primary_kept"] > 0 and e.edges["shadow_kept"] > 0
     assert "primary:" in str(e) and "shadow:" in str(e)
-    cam_only = torchigd.explain(sc.meshes, sc.cam, {"camera_translation": torch.zeros(3)}, sc.lights)
+    cam_only = torchigd.explain(sc.meshes, sc.cam, {"camera_translation": torch.zeros(3)}, lights=sc.lights, wrt="camera_translation")
     assert cam_only.terms == ["interior", "primary"]
     assert any("only the camera moves" in r for r in cam_only.reasons)
-    still = torchigd.explain(sc.meshes, sc.cam, {"albedo": torch.ones(2, 3)}, sc.lights)
+    still = torchigd.explain(sc.meshes, sc.cam, {"albedo": torch.ones(2, 3)}, lights=sc.lights, wrt="albedo")
     assert still.terms == ["interior"]
-    assert torchigd.explain(sc.meshes, sc.cam, {}, sc.lights, terms="all").terms == ["interior", "primary", "shadow"]
-    assert torchigd.explain(sc.meshes, sc.cam, {"translation": torch.zeros(2, 3)}, sc.lights,
+    assert torchigd.explain(sc.meshes, sc.cam, {}, lights=sc.lights, terms="all").terms == ["interior", "primary", "shadow"]
+    assert torchigd.explain(sc.meshes, sc.cam, {"translation": torch.zeros(2, 3)}, lights=sc.lights,
                             terms="interior").terms == ["interior"]
     grad = {"translation": torch.zeros(2, 3, requires_grad=True), "albedo": torch.ones(2, 3)}
-    assert torchigd.explain(sc.meshes, sc.cam, grad, sc.lights).differentiated == ["translation"]
+    assert torchigd.explain(sc.meshes, sc.cam, grad, lights=sc.lights).differentiated == ["translation"]
 
 
 def test_auto_samples_only_the_edges_of_meshes_that_can_hide_or_shadow_something():
     sc = scenes.sphere_floor(32)
     p = {"translation": torch.zeros(2, 3)}
-    auto, every = (torchigd.explain(sc.meshes, sc.cam, p, sc.lights, terms=t) for t in ("auto", "all"))
+    auto, every = (torchigd.explain(sc.meshes, sc.cam, p, lights=sc.lights, terms=t, wrt="translation") for t in ("auto", "all"))
     assert auto.terms == every.terms == ["interior", "primary", "shadow"]
     # the floor's four boundary edges are skipped: nothing lies beneath it, and the light is above it
     assert auto.edges["shadow_edges"] == every.edges["shadow_edges"] - 4
@@ -167,7 +167,7 @@ def test_auto_samples_only_the_edges_of_meshes_that_can_hide_or_shadow_something
 def test_auto_skips_shadows_of_meshes_that_cannot_reach_one_another():
     a, b = scenes.sphere(0.2, centre=(-1.0, 0, 0)), scenes.sphere(0.2, centre=(1.0, 0, 0))
     cam = scenes._camera(32, eye=(0, 0, 4))
-    e = torchigd.explain([a, b], cam, {"translation": torch.zeros(2, 3)}, [torchigd.PointLight((0, 0, 4), 5.0)])
+    e = torchigd.explain([a, b], cam, {"translation": torch.zeros(2, 3)}, lights=[torchigd.PointLight((0, 0, 4), 5.0)], wrt="translation")
     assert e.terms == ["interior"]
 
 
@@ -180,7 +180,7 @@ def test_bad_term_arguments_are_named(terms, edge_spp, match):
     with pytest.raises((ValueError, TypeError), match=match):
         torchigd.render(sc.meshes, sc.cam, sc.params(), lights=sc.lights, terms=terms, edge_spp=edge_spp)
     with pytest.raises((ValueError, TypeError), match="wrt"):
-        torchigd.explain(sc.meshes, sc.cam, sc.params(), sc.lights, wrt="position")
+        torchigd.explain(sc.meshes, sc.cam, sc.params(), lights=sc.lights, wrt="position")
 
 
 def test_mesh_topology_flags():

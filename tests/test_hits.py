@@ -36,7 +36,7 @@ def test_first_hits_match_trimesh(name, bunny_trimesh):
     rng = np.random.default_rng(1)
     origins, dirs = _random_rays(tm, 20000, rng)
     mesh = torchigd.Mesh(tm.vertices, tm.faces)
-    ours = torchigd.intersect(mesh, origins, dirs)
+    ours = {k: v.numpy() for k, v in torchigd.intersect(mesh, origins, dirs).items()}
     t_ref, face_ref = _oracle_first_hits(tm, origins, dirs)
     hit_ours, hit_ref = np.isfinite(ours["t"]), np.isfinite(t_ref)
     assert hit_ref.mean() > 0.3, "the test rays should mostly hit"
@@ -55,4 +55,4 @@ def test_intersect_respects_translation(sphere):
     hits = torchigd.intersect(sphere, o, d, params={"translation": torch.tensor([0.0, 0.0, 1.0])})
     assert abs(hits["t"][0] - 3.0) < 2e-3  # sphere top at z = 2 (icosphere radius 1)
     miss = torchigd.intersect(sphere, o, d, params={"translation": torch.tensor([5.0, 0.0, 0.0])})
-    assert miss["mesh"][0] == -1 and np.isinf(miss["t"][0])
+    assert miss["mesh"][0] == -1 and np.isinf(miss["t"][0].item())

@@ -14,7 +14,7 @@ SCRIPT = textwrap.dedent("""
     s = trimesh.creation.icosphere(subdivisions=4)
     mesh = torchigd.Mesh(s.vertices, s.faces)
     cam = torchigd.Camera.look_at(eye=(0, 0, 4), target=(0, 0, 0), fov=40, width=96, height=96)
-    t = torch.zeros(int(sys.argv[2]), 3, requires_grad=True) if len(sys.argv) > 2 else torch.zeros(3, requires_grad=True)
+    t = torch.zeros(int(sys.argv[2]), 1, 3, requires_grad=True) if len(sys.argv) > 2 else torch.zeros(3, requires_grad=True)
     img = torchigd.render(mesh, cam, {"translation": t}, lights=[torchigd.PointLight((2, 3, 4), 30.0)],
                           spp=int(sys.argv[1]))
     img.sum().backward()
@@ -63,7 +63,7 @@ EDGE_SCRIPT = textwrap.dedent("""
     img = torchigd.render(sc.meshes, sc.cam, {{"translation": t}}, lights=sc.lights, spp=1, terms="all",
                           edge_spp=float(sys.argv[1]))
     img.sum().backward()
-    e = torchigd.explain(sc.meshes, sc.cam, {{"translation": t}}, sc.lights, edge_spp=float(sys.argv[1]))
+    e = torchigd.explain(sc.meshes, sc.cam, {{"translation": t}}, lights=sc.lights, edge_spp=float(sys.argv[1]))
     print(e.edges["primary_samples"] + e.edges["shadow_samples"])
     print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
 """)

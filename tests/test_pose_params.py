@@ -130,12 +130,12 @@ def test_albedo_and_light_intensity_are_linear(ellipsoid):
 
 def test_batch_matches_single_renders(ellipsoid):
     cam, lights = _view(20)
-    t = torch.tensor([[0.0, 0, 0], [0.1, 0, 0], [0, -0.2, 0.1]], dtype=F64, requires_grad=True)
+    t = torch.tensor([[[0.0, 0, 0]], [[0.1, 0, 0]], [[0, -0.2, 0.1]]], dtype=F64, requires_grad=True)  # (B, M, 3)
     r = torch.tensor([0.1, 0.2, 0.3], dtype=F64)
     batch = torchigd.render(ellipsoid, cam, {"translation": t, "rotation": r}, lights=lights, spp=2)
     assert batch.shape == (3, 20, 20, 3)
     for b in range(3):
-        single = torchigd.render(ellipsoid, cam, {"translation": t[b].detach(), "rotation": r}, lights=lights, spp=2)
+        single = torchigd.render(ellipsoid, cam, {"translation": t[b, 0].detach(), "rotation": r}, lights=lights, spp=2)
         assert torch.equal(batch[b].detach(), single)
     batch[1].sum().backward()
     assert t.grad[1].abs().sum() > 0 and torch.all(t.grad[0] == 0) and torch.all(t.grad[2] == 0)
@@ -143,12 +143,12 @@ def test_batch_matches_single_renders(ellipsoid):
 
 def test_batch_of_camera_poses_with_two_meshes(ellipsoid):
     cam, lights = _view(16)
-    ct = torch.tensor([[0.0, 0, 0], [0.2, 0, 0]], dtype=F64)
+    ct = torch.tensor([[[0.0, 0, 0]], [[0.2, 0, 0]]], dtype=F64)  # (B, V, 3), one camera
     tr = torch.tensor([[[-0.5, 0, 0], [0.5, 0, 0]], [[-0.5, 0, 0], [0.6, 0, 0]]], dtype=F64)
     out = torchigd.render([ellipsoid, ellipsoid], cam, {"camera_translation": ct, "translation": tr}, lights=lights,
                           spp=1)
     assert out.shape == (2, 16, 16, 3)
-    single = torchigd.render([ellipsoid, ellipsoid], cam, {"camera_translation": ct[1], "translation": tr[1]},
+    single = torchigd.render([ellipsoid, ellipsoid], cam, {"camera_translation": ct[1, 0], "translation": tr[1]},
                              lights=lights, spp=1)
     assert torch.equal(out[1], single)
 
@@ -159,7 +159,7 @@ def test_batch_of_camera_poses_with_two_meshes(ellipsoid):
     ({"rotation": torch.tensor([0.0, float("nan"), 0])}, "rotation.*NaN"),
     ({"camera_rotation": torch.zeros(4)}, "camera_rotation.*shape"),
     ({"camera_translation": torch.tensor([float("inf"), 0, 0])}, "camera_translation.*Inf"),
-    ({"translation": torch.zeros(2, 3), "rotation": torch.zeros(3, 3)}, "rotation.*batch size 3"),
+    ({"translation": torch.zeros(2, 1, 3), "rotation": torch.zeros(3, 1, 3)}, "batch size"),
     ({"albedo": torch.zeros(2)}, "albedo.*shape"),
     ({"light_intensity": torch.tensor([-1.0])}, "light_intensity.*non-negative"),
     ({"light_position": torch.zeros(2, 2)}, "light_position.*shape"),

@@ -132,6 +132,6 @@ def test_shadow_blocks_light():
     # blocker at the centre: the camera sees the blocker's top, lit (faces the light)
     assert shadowed[32, 32, 0] > 0
     # just outside the blocker's image but inside its shadow footprint on the plane: dark
-    shadow_px = cam.project(np.array([[0.5, 0.0, 0.0]]))[0]
+    shadow_px = cam.project(np.array([[0.5, 0.0, 0.0]]))[0][0]
     col, row = int(shadow_px[0]), int(shadow_px[1])
     assert shadowed[row, col, 0] < 0.05 * without[row, col, 0]

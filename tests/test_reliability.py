@@ -71,7 +71,8 @@ def test_only_the_given_file_is_read(tmp_path, monkeypatch):
         return real_open(file, *a, **k)
 
     monkeypatch.setattr(builtins, "open", spy)
-    torchigd.Mesh.load(obj)
+    with pytest.raises(ValueError, match="outside the mesh's folder"):  # said, not silently skipped
+        torchigd.Mesh.load(obj)
     try:
         torchigd.Mesh.load(gltf)
     except ValueError:

@@ -3,17 +3,18 @@
 Gradients with respect to object and camera poses come from the interior
 integral derivative: hit points move rigidly with their objects and the
 pixel filter, shading and area Jacobian are differentiated along that motion;
-boundary terms (occlusion silhouettes, shadow edges) are added where a scene
-needs them (``torchigd.explain`` says which).
+boundary terms (occlusion silhouettes, intersection curves, shadow edges) are
+added where a scene needs them (``torchigd.explain`` says which).
 """
 from . import io
 from .camera import Camera
 from .explain import Explanation, explain
-from .params import axis_angle_to_matrix
 from .query import intersect
 from .rendering import Samples, gradient_image, render, shade, trace
-from .scene import Mesh, PointLight
+from .rotations import axis_angle_to_matrix, matrix_to_axis_angle
+from .scene import AmbientLight, DirectionalLight, Mesh, PointLight
 
-__all__ = ["Camera", "Mesh", "PointLight", "Samples", "render", "trace", "shade", "gradient_image",
-           "axis_angle_to_matrix", "intersect", "io", "explain", "Explanation"]
-__version__ = "0.1.0"
+__all__ = ["Camera", "Mesh", "PointLight", "DirectionalLight", "AmbientLight", "Samples", "render", "trace", "shade",
+           "gradient_image", "axis_angle_to_matrix", "matrix_to_axis_angle", "intersect", "io", "explain",
+           "Explanation"]
+__version__ = "0.2.0"

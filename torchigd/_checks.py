@@ -72,6 +72,13 @@ def rgb(value, name: str, *, nonnegative: bool = True) -> np.ndarray:
     return arr
 
 
+def real_number(value, name: str) -> float:
+    """A real Python/numpy number (not a bool) as a float."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name}: expected a number, got {value!r}")
+    return float(value)
+
+
 def positive_int(value, name: str, maximum: int | None = None) -> int:
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (numbers.Integral, np.integer)):
         raise TypeError(f"{name}: expected a positive integer, got {value!r}")

@@ -1,24 +1,44 @@
 """The ``params`` dict: validation and resolution into the world transforms,
-albedos, lights and camera pose that the kernels differentiate.
+albedos, lights, cameras and appearance arrays that the kernels differentiate.
 
-Every key is optional and differentiable:
+Every key is optional and differentiable (M meshes, V cameras, L lights of
+which P point and D directional, in the order of the lights list):
 
-=====================  =========================  ===========================================
-key                    shape                      meaning
-=====================  =========================  ===========================================
-translation            (3,) one mesh, or (M, 3)   added to each mesh's rest pose
-rotation               (3,) or (M, 3)             axis-angle (radians) about each mesh's pivot
-camera_translation     (3,)                       added to the camera centre (world frame)
-camera_rotation        (3,)                       axis-angle applied to the camera-to-world rotation
-albedo                 (3,) or (M, 3)             replaces each mesh's albedo
-light_intensity        (L,) or (L, 3)             replaces each light's intensity
-light_position         (3,) one light, or (L, 3)  replaces each light's position
-=====================  =========================  ===========================================
+====================  ==================================  ==================================================
+key                   shape                               meaning
+====================  ==================================  ==================================================
+translation           (M, 3); (3,) for one mesh           ``x' = R (x - pivot) + pivot + t``
+rotation              (M, 3); (3,) for one mesh           axis-angle (radians) about each mesh's pivot
+albedo                (M, 3); (3,) for one mesh           replaces each mesh's albedo (scales its texture/colours)
+camera_translation    (3,) all views, or (V, 3)           added to each camera's centre (world frame)
+camera_rotation       (3,) all views, or (V, 3)           axis-angle w: camera-to-world rotation becomes
+                                                          exp(w) R (a turn in the world frame about the centre)
+camera_focal          (2,) all views, or (V, 2)           replaces (fx, fy), pixels
+camera_principal      (2,) all views, or (V, 2)           replaces (cx, cy), pixels (corner convention)
+light_intensity       (L, 3) or (L,); (3,) or () for one  replaces each light's intensity
+light_position        (P, 3); (3,) for one                replaces the point lights' positions
+light_direction       (D, 3); (3,) for one                replaces the directional lights' directions
+texture               (Ht, Wt, 3), or a list per mesh      replaces a textured mesh's texture (linear RGB)
+vertex_colors         (V_m, 3), or a list per mesh          replaces (or gives) a mesh's vertex colours
+====================  ==================================  ==================================================
 
-Batches: a leading dimension B on any of them, ``(B, 3)`` / ``(B, M, 3)`` /
-``(B, L)`` ..., renders B images ``(B, H, W, 3)`` in one call; every batched
-key must have the same B. A shape that reads as unbatched is unbatched: with
-one mesh, ``(1, 3)`` is the mesh's translation, not a batch of one.
+Mesh keys also take a list with one entry per mesh, each (3,) or None (the
+mesh's rest pose or own albedo): a mesh whose entries do not require grad
+then costs no backward work, and so does a row of ``torch.stack([...])``
+built from a tensor that does not.
+
+Batches are explicit: a leading dimension B on the full per-item shape,
+``(B, M, 3)``, ``(B, V, 3)``, ``(B, L, 3)`` ..., renders B images in one call
+(every element with the same samples: common random numbers). With one
+mesh, ``(B, 3)`` is refused rather than guessed (it could be a rotation
+matrix, or per-face colours): write ``(B, 1, 3)``, or use ``torch.func.vmap``.
+Textures and vertex colours are shared by the batch.
+
+The image's dtype is torch's promotion of every floating params value and a
+tensor background (``torch.result_type`` semantics; integer tensors count as
+the default dtype); with no tensors, the default dtype. Kernels compute in
+float64 whatever the dtype; a float16 / bfloat16 image or gradient that
+would overflow raises.
 """
 from __future__ import annotations
 
@@ -28,74 +48,138 @@ import numpy as np
 import torch
 
 from . import _checks
+from .rotations import axis_angle_to_matrix
 
 MESH_KEYS = ("translation", "rotation", "albedo")
-CAMERA_KEYS = ("camera_translation", "camera_rotation")
-LIGHT_KEYS = ("light_intensity", "light_position")
-KEYS = MESH_KEYS + CAMERA_KEYS + LIGHT_KEYS
+CAMERA_KEYS = ("camera_translation", "camera_rotation", "camera_focal", "camera_principal")
+LIGHT_KEYS = ("light_intensity", "light_position", "light_direction")
+APPEARANCE_KEYS = ("texture", "vertex_colors")
+KEYS = MESH_KEYS + CAMERA_KEYS + LIGHT_KEYS + APPEARANCE_KEYS
 
 F64 = torch.float64
 
 
 @dataclass
 class Resolved:
-    """Inputs of the render Function: float64 CPU tensors, differentiable
-    with respect to the user's params through ordinary torch ops."""
+    """Inputs of the kernels: float64 CPU tensors with a leading batch axis B,
+    differentiable with respect to the user's params through ordinary torch ops."""
 
-    R: torch.Tensor          # (M, 3, 3) mesh rotations
-    t: torch.Tensor          # (M, 3) mesh translations
-    albedo: torch.Tensor     # (M, 3)
-    light_pos: torch.Tensor  # (L, 3)
-    light_I: torch.Tensor    # (L, 3)
-    cam_R: torch.Tensor      # (3, 3) camera-to-world rotation
-    cam_t: torch.Tensor      # (3,) camera centre
-    dtype: torch.dtype       # of the returned image
+    tensors: list        # R (B,M,3,3), t, albedo (B,M,3), light_vec, light_I (B,L,3), cam_R (B,V,3,3), cam_t (B,V,3),
+                         # intr (B,V,4), background (B,3)
+    textures: list       # per mesh: (Ht, Wt, 3) tensor, or an empty tensor (the mesh's own)
+    vertex_colors: list  # per mesh: (V_m, 3) tensor, or empty
+    batched: bool        # the user's params had a batch axis
+    dtype: torch.dtype   # of the returned image
     device: torch.device
+    mesh_grad: tuple     # per mesh: whether any of its parameters may be differentiated
 
-    def tensors(self) -> tuple:
-        return (self.R, self.t, self.albedo, self.light_pos, self.light_I, self.cam_R, self.cam_t)
+    def inputs(self) -> list:
+        return list(self.tensors) + list(self.textures) + list(self.vertex_colors)
 
-
-def axis_angle_to_matrix(w: torch.Tensor) -> torch.Tensor:
-    """Rodrigues' formula for (..., 3) axis-angle vectors, smooth at zero
-    (a Taylor series below 1e-4 rad keeps the gradient finite there)."""
-    theta2 = (w * w).sum(-1)
-    small = theta2 < 1e-8
-    safe2 = torch.where(small, torch.ones_like(theta2), theta2)
-    theta = safe2.sqrt()
-    a = torch.where(small, 1 - theta2 / 6 + theta2 * theta2 / 120, torch.sin(theta) / theta)
-    b = torch.where(small, 0.5 - theta2 / 24 + theta2 * theta2 / 720, (1 - torch.cos(theta)) / safe2)
-    zero = torch.zeros_like(w[..., 0])
-    K = torch.stack(
-        [zero, -w[..., 2], w[..., 1], w[..., 2], zero, -w[..., 0], -w[..., 1], w[..., 0], zero], dim=-1
-    ).reshape(w.shape[:-1] + (3, 3))
-    eye = torch.eye(3, dtype=w.dtype, device=w.device).expand_as(K)
-    return eye + a[..., None, None] * K + b[..., None, None] * (K @ K)
+    @property
+    def batch(self) -> int:
+        return self.tensors[0].shape[0]
 
 
-def _per_item(value: torch.Tensor, key: str, count: int, what: str, allow_scalar_rows: bool = False) -> torch.Tensor:
-    """(count, 3) from (3,) when count == 1, or from (count, 3); with
-    allow_scalar_rows also (count,) -> grey rows."""
-    if value.shape == (count, 3):
-        return value
-    if value.shape == (3,) and count == 1:
-        return value.reshape(1, 3)
-    if allow_scalar_rows and value.shape == (count,):
-        return value.reshape(count, 1).expand(count, 3)
-    if allow_scalar_rows and count == 1 and value.shape == ():
-        return value.reshape(1, 1).expand(1, 3)
-    shapes = f"({count}, 3)" + (" or (3,)" if count == 1 else "") + (f" or ({count},)" if allow_scalar_rows else "")
-    raise ValueError(f"params[{key!r}]: expected shape {shapes} for {count} {what}, got {tuple(value.shape)}")
+def _is_transformed(x) -> bool:
+    """Whether x is wrapped by torch.func (vmap, grad, jvp): its requires_grad says nothing then."""
+    try:
+        return bool(torch._C._functorch.is_functorch_wrapped_tensor(x))
+    except AttributeError:  # pragma: no cover
+        return False
 
 
-def _unbatched_shapes(key: str, M: int, L: int) -> list:
-    if key in MESH_KEYS:
-        return [(M, 3)] + ([(3,)] if M == 1 else [])
-    if key in CAMERA_KEYS:
-        return [(3,)]
-    if key == "light_position":
-        return [(L, 3)] + ([(3,)] if L == 1 else [])
-    return [(L, 3), (L,)] + ([(), (3,)] if L == 1 else [])  # light_intensity
+def _tracked(x) -> bool:
+    """Whether a gradient (reverse or forward mode) may flow through x."""
+    import torch.autograd.forward_ad as fwAD
+
+    if torch.compiler.is_compiling() or _is_transformed(x):
+        return True
+    if x.requires_grad:
+        return True
+    return getattr(fwAD, "_current_level", -1) >= 0 and fwAD.unpack_dual(x).tangent is not None
+
+
+def _rows_tracked(x, count: int) -> list:
+    """Per row of a (count, ...) value, whether a gradient may flow into it: a
+    ``torch.stack`` of tensors of which some are constant tells row by row."""
+    if not _tracked(x):
+        return [False] * count
+    fn = None if torch.compiler.is_compiling() or _is_transformed(x) else x.grad_fn
+    if fn is not None and fn.name() == "StackBackward0" and getattr(fn, "_saved_dim", None) == 0 \
+            and len(fn.next_functions) == count:
+        return [f is not None for f, _ in fn.next_functions]
+    return [True] * count
+
+
+def _tensor(value, name: str) -> torch.Tensor:
+    """A floating tensor (numbers, arrays and integer tensors converted); shapes only, values are
+    checked where the kernels read them (so that torch.compile and vmap see no data-dependent code)."""
+    if not isinstance(value, torch.Tensor):
+        value = torch.as_tensor(_checks.float_array(value, name))
+    if value.device.type == "meta":
+        raise ValueError(f"{name}: a meta tensor has no values")
+    if value.dtype == torch.bool or value.is_complex():
+        raise TypeError(f"{name}: expected a real floating tensor, got {value.dtype}")
+    if not value.is_floating_point():
+        value = value.to(torch.get_default_dtype())
+    return value
+
+
+def _hint(key: str, shape: tuple, count: int, mesh=None) -> str:
+    if key in ("rotation", "camera_rotation") and shape[-2:] == (3, 3):
+        return " (a rotation matrix? params take axis-angle vectors: torchigd.matrix_to_axis_angle(R))"
+    if key == "albedo" and mesh is not None and len(shape) == 2 and shape[0] in (len(mesh.faces), len(mesh.vertices)):
+        return " (per-face or per-vertex colours? use Mesh(face_colors=...) or params['vertex_colors'])"
+    if count == 1 and len(shape) == 2:
+        return f" (a batch of {shape[0]}? batches are explicit: pass shape ({shape[0]}, 1, {shape[1]}), or torch.func.vmap)"
+    return ""
+
+
+def _items(key: str, value, count: int, width: int, what: str, shared: bool = False, greys: bool = False,
+           mesh=None):
+    """(B or None, tensor of shape (B?, count, width)) for one params value.
+
+    Unbatched forms: (count, width); (width,) when count == 1 or ``shared``
+    (then broadcast); with ``greys`` also (count,) and, when count == 1, ().
+    Batched: (B, count, width) only."""
+    shape = tuple(value.shape)
+    forms = [(count, width)] + ([(width,)] if count == 1 or shared else []) + \
+        ([(count,)] + ([()] if count == 1 else []) if greys else [])
+    if shape == (count, width):
+        return None, value
+    if shape == (width,) and (count == 1 or shared):
+        return None, value.reshape(1, width).expand(count, width)
+    if greys and shape == (count,):
+        return None, value.reshape(count, 1).expand(count, width)
+    if greys and count == 1 and shape == ():
+        return None, value.reshape(1, 1).expand(1, width)
+    if len(shape) == 3 and shape[1:] == (count, width):
+        if shape[0] == 0:
+            raise ValueError(f"params[{key!r}]: an empty batch")
+        return shape[0], value
+    pretty = " or ".join(str(f) for f in forms) + f", or (B, {count}, {width}) for a batch of B"
+    raise ValueError(f"params[{key!r}]: expected shape {pretty} for {count} {what}, got {shape}"
+                     + _hint(key, shape, count, mesh))
+
+
+def _per_mesh_list(key: str, value, meshes, default):
+    """A list with one entry per mesh (None: the default) as an (M, 3) tensor, and which entries are tracked."""
+    M = len(meshes)
+    if len(value) != M:
+        raise ValueError(f"params[{key!r}]: a list needs one entry per mesh ({M}), got {len(value)}")
+    rows, tracked = [], []
+    for m, entry in enumerate(value):
+        if entry is None:
+            rows.append(default(m))
+            tracked.append(False)
+            continue
+        x = _tensor(entry, f"params[{key!r}][{m}]")
+        if tuple(x.shape) != (3,):
+            raise ValueError(f"params[{key!r}][{m}]: expected shape (3,), got {tuple(x.shape)}")
+        rows.append(x)
+        tracked.append(_tracked(x))
+    return rows, tracked
 
 
 def _checked(params) -> dict:
@@ -106,77 +190,154 @@ def _checked(params) -> dict:
     unknown = sorted(set(params) - set(KEYS))
     if unknown:
         raise ValueError(f"params: unknown key(s) {unknown}; known keys are {list(KEYS)}")
-    return {k: _checks.finite_tensor(v, f"params[{k!r}]") for k, v in params.items()}
+    return params
 
 
-def split_batch(params, num_meshes: int, num_lights: int):
-    """(B, [params of each batch element]) for batched params, (None, [params]) otherwise."""
-    values = _checked(params)
-    sizes = {}
+def _appearance(key: str, value, meshes, want: str):
+    """params['texture'] / ['vertex_colors'] as one tensor (or None) per mesh."""
+    M = len(meshes)
+    if isinstance(value, (list, tuple)):
+        if len(value) != M:
+            raise ValueError(f"params[{key!r}]: a list needs one entry per mesh ({M}), got {len(value)}")
+        entries = list(value)
+    else:
+        holders = [m for m, mesh in enumerate(meshes) if getattr(mesh, want) is not None]
+        if len(holders) != 1 and not (M == 1 and key == "vertex_colors"):
+            raise ValueError(f"params[{key!r}]: a single tensor needs exactly one mesh with {want.replace('_', ' ')} "
+                             f"({len(holders)} have one); pass a list with one entry (or None) per mesh")
+        entries = [None] * M
+        entries[holders[0] if holders else 0] = value
+    out = []
+    for m, (mesh, entry) in enumerate(zip(meshes, entries)):
+        if entry is None:
+            out.append(None)
+            continue
+        x = _tensor(entry, f"params[{key!r}]")
+        if key == "texture":
+            if mesh.corner_uv is None:
+                raise ValueError(f"params['texture']: mesh {m} has no uv coordinates to map a texture with")
+            if x.dim() != 3 or x.shape[2] != 3 or x.shape[0] < 1 or x.shape[1] < 1:
+                raise ValueError(f"params['texture']: expected an (Ht, Wt, 3) linear RGB tensor for mesh {m}, "
+                                 f"got {tuple(x.shape)}")
+        else:
+            if mesh.texture is not None:
+                raise ValueError(f"params['vertex_colors']: mesh {m} is textured (its texture colours it)")
+            if tuple(x.shape) != (len(mesh.vertices), 3):
+                raise ValueError(f"params['vertex_colors']: expected shape ({len(mesh.vertices)}, 3) for mesh {m}, "
+                                 f"got {tuple(x.shape)}")
+        out.append(x)
+    return out
+
+
+def result_dtype(values) -> torch.dtype:
+    """torch's promotion of the floating tensors among ``values`` (default dtype without any)."""
+    dtype = None
+    for v in values:
+        if isinstance(v, torch.Tensor):
+            d = v.dtype if v.is_floating_point() else torch.get_default_dtype()
+            dtype = d if dtype is None else torch.promote_types(dtype, d)
+    return torch.get_default_dtype() if dtype is None else dtype
+
+
+def resolve(params, meshes, lights, cameras, background=0.0) -> Resolved:
+    """The kernels' inputs for these params (see the module docstring for the shapes)."""
+    raw = _checked(params)
+    M, L, V = len(meshes), len(lights), len(cameras)
+    point = [i for i, l in enumerate(lights) if l.kind == 0]
+    directional = [i for i, l in enumerate(lights) if l.kind == 1]
+    values, lists = {}, {}
+    for k, v in raw.items():
+        if k in APPEARANCE_KEYS:
+            continue
+        if k in MESH_KEYS and isinstance(v, (list, tuple)) and any(isinstance(x, torch.Tensor) or x is None for x in v):
+            lists[k] = v
+        else:
+            values[k] = _tensor(v, f"params[{k!r}]")
+    bg = _tensor(background, "background") if isinstance(background, torch.Tensor) else torch.as_tensor(
+        _checks.rgb(background, "background"))
+    if bg.shape not in ((), (3,)):
+        raise ValueError(f"background: expected a scalar or 3 values (RGB), got shape {tuple(bg.shape)}")
+    textures = _appearance("texture", raw["texture"], meshes, "texture") if "texture" in raw else [None] * M
+    vcolors = _appearance("vertex_colors", raw["vertex_colors"], meshes, "vertex_colors") \
+        if "vertex_colors" in raw else [None] * M
+    every = list(values.values()) + [x for v in lists.values() for x in v if isinstance(x, torch.Tensor)] + \
+        [x for x in textures + vcolors if x is not None] + ([bg] if isinstance(background, torch.Tensor) else [])
+    dtype = result_dtype(every)
+    device = next((v.device for v in every if isinstance(v, torch.Tensor)), torch.device("cpu"))
+    for x in every:
+        if isinstance(x, torch.Tensor) and x.device != device:
+            raise ValueError(f"params: tensors on {x.device} and {device}; put them on one device")
+
+    def to64(x):
+        return x.to(device="cpu", dtype=F64)
+
+    specs = {  # key: (count, width, what, shared, greys)
+        "translation": (M, 3, "mesh(es)", False, False), "rotation": (M, 3, "mesh(es)", False, False),
+        "albedo": (M, 3, "mesh(es)", False, False),
+        "camera_translation": (V, 3, "camera(s)", True, False), "camera_rotation": (V, 3, "camera(s)", True, False),
+        "camera_focal": (V, 2, "camera(s)", True, False), "camera_principal": (V, 2, "camera(s)", True, False),
+        "light_intensity": (L, 3, "light(s)", False, True),
+        "light_position": (len(point), 3, "point light(s)", False, False),
+        "light_direction": (len(directional), 3, "directional light(s)", False, False),
+    }
+    items, sizes = {}, {}
+    mesh_rows = [[False] * M]
     for k, v in values.items():
-        shapes = _unbatched_shapes(k, num_meshes, num_lights)
-        if tuple(v.shape) not in shapes and v.dim() >= 1 and tuple(v.shape[1:]) in shapes:
-            sizes[k] = v.shape[0]
-    if not sizes:
-        return None, [values]
-    B = next(iter(sizes.values()))
+        count, width, what, shared, greys = specs[k]
+        if count == 0:
+            raise ValueError(f"params[{k!r}]: the scene has no {what}")
+        B, item = _items(k, v, count, width, what, shared, greys, meshes[0] if M == 1 else None)
+        if B is not None:
+            sizes[k] = B
+        items[k] = to64(item)
+        if k in MESH_KEYS:
+            mesh_rows.append(_rows_tracked(v, M) if B is None else [_tracked(v)] * M)
+    defaults = {"translation": lambda m: torch.zeros(3, dtype=F64), "rotation": lambda m: torch.zeros(3, dtype=F64),
+                "albedo": lambda m: torch.tensor(meshes[m].albedo, dtype=F64)}
+    for k, v in lists.items():
+        rows, tracked = _per_mesh_list(k, v, meshes, defaults[k])
+        items[k] = torch.stack([to64(r) for r in rows])
+        mesh_rows.append(tracked)
+    for x_m, (tex, vc) in enumerate(zip(textures, vcolors)):
+        mesh_rows.append([m == x_m and any(x is not None and _tracked(x) for x in (tex, vc)) for m in range(M)])
+    B = max(sizes.values()) if sizes else 1
     for k, b in sizes.items():
         if b != B:
-            raise ValueError(f"params[{k!r}]: batch size {b} differs from the batch size {B} of "
-                             f"params[{next(iter(sizes))!r}]")
-    if B == 0:
-        raise ValueError(f"params[{next(iter(sizes))!r}]: empty batch")
-    return B, [{k: (v[b] if k in sizes else v) for k, v in values.items()} for b in range(B)]
+            other = next(o for o, ob in sizes.items() if ob == B)
+            raise ValueError(f"params[{k!r}]: batch size {b} differs from the batch size {B} of params[{other!r}]")
 
+    def batched(x, tail):  # (B, *tail) from (*tail) or (B, *tail)
+        return x if x.dim() == len(tail) + 1 else x.unsqueeze(0).expand((B,) + tuple(tail))
 
-def resolve(params, meshes, lights, camera) -> Resolved:
-    values = _checked(params)
-    dtype = next((v.dtype for v in values.values()), torch.get_default_dtype())
-    device = next((v.device for v in values.values()), torch.device("cpu"))
-    for k, v in values.items():
-        if v.device != device:
-            raise ValueError(f"params[{k!r}]: on {v.device}, but other params are on {device}")
-    cpu = {k: v.to(device="cpu", dtype=F64) for k, v in values.items()}
-    for k, v in cpu.items():
-        limit = _checks.MAX_RADIOMETRIC if k in ("albedo", "light_intensity") else (
-            1e6 if k.endswith("rotation") else _checks.MAX_COORD)
-        _checks.bounded(v, f"params[{k!r}]", limit)
-
-    M, L = len(meshes), len(lights)
-    if "translation" in cpu:
-        t = _per_item(cpu["translation"], "translation", M, "mesh(es)")
-    else:
-        t = torch.zeros(M, 3, dtype=F64)
-    if "rotation" in cpu:
-        R = axis_angle_to_matrix(_per_item(cpu["rotation"], "rotation", M, "mesh(es)"))
-    else:
-        R = torch.eye(3, dtype=F64).repeat(M, 1, 1)
-    if "albedo" in cpu:
-        albedo = _per_item(cpu["albedo"], "albedo", M, "mesh(es)")
-        if bool((albedo.detach() < 0).any()):
-            raise ValueError("params['albedo']: must be non-negative")
-    else:
-        albedo = torch.as_tensor(np.stack([m.albedo for m in meshes]), dtype=F64)
-
-    if "light_position" in cpu:
-        light_pos = _per_item(cpu["light_position"], "light_position", L, "light(s)")
-    else:
-        light_pos = torch.as_tensor(np.array([l.position for l in lights]).reshape(L, 3), dtype=F64)
-    if "light_intensity" in cpu:
-        light_I = _per_item(cpu["light_intensity"], "light_intensity", L, "light(s)", allow_scalar_rows=True)
-        if bool((light_I.detach() < 0).any()):
-            raise ValueError("params['light_intensity']: must be non-negative")
-    else:
-        light_I = torch.as_tensor(np.array([l.intensity for l in lights]).reshape(L, 3), dtype=F64)
-
-    cam_R = torch.as_tensor(camera.rotation, dtype=F64)
-    cam_t = torch.as_tensor(camera.position, dtype=F64)
-    for key in CAMERA_KEYS:
-        if key in cpu and cpu[key].shape != (3,):
-            raise ValueError(f"params[{key!r}]: expected shape (3,), got {tuple(cpu[key].shape)}")
-    if "camera_rotation" in cpu:
-        cam_R = axis_angle_to_matrix(cpu["camera_rotation"]) @ cam_R
-    if "camera_translation" in cpu:
-        cam_t = cam_t + cpu["camera_translation"]
-    return Resolved(R, t.contiguous(), albedo.contiguous(), light_pos.contiguous(), light_I.contiguous(),
-                    cam_R, cam_t, dtype, device)
+    t = batched(items["translation"], (M, 3)) if "translation" in items else torch.zeros(B, M, 3, dtype=F64)
+    R = axis_angle_to_matrix(batched(items["rotation"], (M, 3))) if "rotation" in items else \
+        torch.eye(3, dtype=F64).expand(B, M, 3, 3)
+    albedo = batched(items["albedo"], (M, 3)) if "albedo" in items else \
+        torch.as_tensor(np.stack([m.albedo for m in meshes]), dtype=F64).expand(B, M, 3)
+    vec = torch.as_tensor(np.array([l.vector for l in lights]).reshape(L, 3), dtype=F64).expand(B, L, 3)
+    for key, idx in (("light_position", point), ("light_direction", directional)):
+        if key in items:
+            rows = batched(items[key], (len(idx), 3))
+            cols = [rows[:, idx.index(i)] if i in idx else vec[:, i] for i in range(L)]
+            vec = torch.stack(cols, 1)
+    light_I = batched(items["light_intensity"], (L, 3)) if "light_intensity" in items else \
+        torch.as_tensor(np.array([l.intensity for l in lights]).reshape(L, 3), dtype=F64).expand(B, L, 3)
+    cam_R = torch.as_tensor(np.stack([c.rotation for c in cameras]), dtype=F64).expand(B, V, 3, 3)
+    cam_t = torch.as_tensor(np.stack([c.position for c in cameras]), dtype=F64).expand(B, V, 3)
+    if "camera_rotation" in items:
+        cam_R = axis_angle_to_matrix(batched(items["camera_rotation"], (V, 3))) @ cam_R
+    if "camera_translation" in items:
+        cam_t = cam_t + batched(items["camera_translation"], (V, 3))
+    focal = torch.as_tensor([[c.fx, c.fy] for c in cameras], dtype=F64).expand(B, V, 2)
+    principal = torch.as_tensor([[c.cx, c.cy] for c in cameras], dtype=F64).expand(B, V, 2)
+    if "camera_focal" in items:
+        focal = batched(items["camera_focal"], (V, 2))
+    if "camera_principal" in items:
+        principal = batched(items["camera_principal"], (V, 2))
+    intr = torch.cat([focal, principal], -1)
+    background = to64(bg).reshape(-1).expand(3).expand(B, 3)
+    mesh_grad = tuple(any(rows[m] for rows in mesh_rows) for m in range(M))
+    tensors = [R, t, albedo, vec, light_I, cam_R, cam_t, intr, background]
+    empty = torch.zeros(0, dtype=F64)
+    return Resolved([x.contiguous() for x in tensors], [empty if x is None else to64(x) for x in textures],
+                    [empty if x is None else to64(x) for x in vcolors], bool(sizes), dtype, device, mesh_grad)

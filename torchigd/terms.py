@@ -1,18 +1,23 @@
 """Which gradient terms a scene needs (METHOD.md section 4), and why.
 
 The interior term is exact when nothing but the (constant) background lies
-behind a moving silhouette and no moving shadow edge falls on a visible
-surface. Two boundary terms cover the rest:
+behind a moving silhouette, no two meshes pass through each other, and no
+moving shadow edge falls on a visible surface. Two boundary terms cover the rest:
 
 - ``primary``: occlusion boundaries seen from the camera (an object in front
   of a wall, two objects overlapping, a bunny's ear crossing its body, and
-  the curve where two meshes pass through each other);
-- ``shadow``: shadow edges of point lights on visible receivers.
+  the curve where two meshes pass through each other); every output needs
+  it (rgb, mask, depth, normal, uv: the occluded surface's value against
+  the background is what the interior term gets wrong);
+- ``shadow``: shadow edges of point and directional lights on visible
+  receivers; only rgb has shadows.
 
 ``terms="auto"`` turns each on only when the scene can have it, judged
-conservatively from bounding spheres and mesh convexity; ``"interior"``,
-``"primary"``, ``"shadow"`` (the interior plus that one term) and ``"all"``
-override the choice. ``explain`` reports the decision.
+conservatively from bounding spheres, boxes and mesh topology (the same
+welded edges the boundary sampler uses); ``"interior"``, ``"primary"``,
+``"shadow"`` (the interior plus that one term) and ``"all"`` override the
+choice. ``choose`` is the one decision: render's backward and jvp and
+``explain`` all call it.
 """
 from __future__ import annotations
 
@@ -20,11 +25,10 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-import torch
 
 TERMS = ("auto", "interior", "primary", "shadow", "all")
-_MESH_POSE = ("R", "t")
-_CAMERA_POSE = ("cam_R", "cam_t")
+MESH_POSE = ("R", "t")
+CAMERA_POSE = ("cam_R", "cam_t")
 
 
 @dataclass
@@ -49,15 +53,6 @@ def check_terms(terms) -> str:
     return terms
 
 
-def differentiated(tensor: torch.Tensor) -> bool:
-    """Whether a gradient (reverse or forward mode) will flow through ``tensor``."""
-    import torch.autograd.forward_ad as fwAD
-
-    if tensor.requires_grad:
-        return True
-    return getattr(fwAD, "_current_level", -1) >= 0 and fwAD.unpack_dual(tensor).tangent is not None
-
-
 def _placed(meshes, R, t):
     """Per mesh at its current pose: world bounding sphere (centre, radius),
     world bounding-box corners, and for a planar mesh its world plane (point, normal)."""
@@ -79,10 +74,40 @@ def boxes_overlap(a, b) -> bool:
     return bool(np.all(a.min(axis=0) <= b.max(axis=0)) and np.all(b.min(axis=0) <= a.max(axis=0)))
 
 
-def overlap_seen_from(eye, a, b) -> bool:
-    """Whether spheres a and b can overlap as seen from the point ``eye`` (conservative)."""
+class Viewpoint:
+    """Where silhouettes are seen from: a point (camera, point light) or a direction (directional light)."""
+
+    def __init__(self, point=None, direction=None):
+        self.point = None if point is None else np.asarray(point, float)
+        self.direction = None if direction is None else np.asarray(direction, float) / np.linalg.norm(direction)
+
+    def toward(self, x):
+        """Unit vector from the viewpoint toward x, and the distance along it (inf for a direction)."""
+        if self.point is None:
+            return self.direction, math.inf
+        d = x - self.point
+        n = float(np.linalg.norm(d))
+        return (d / n if n > 0 else d), n
+
+    def depth(self, x) -> float:
+        """Distance from the viewpoint (along the direction, for a directional light)."""
+        if self.point is None:
+            return float(np.dot(x, self.direction))
+        return float(np.linalg.norm(x - self.point))
+
+    def side(self, p0, n) -> float:
+        """Which side of the plane (p0, n) the viewpoint is on: sign of n . (eye - p0); for a direction, of -n . d."""
+        return float(np.dot(n, self.point - p0)) if self.point is not None else -float(np.dot(n, self.direction))
+
+
+def overlap_seen_from(view: Viewpoint, a, b) -> bool:
+    """Whether spheres a and b can overlap as seen from the viewpoint (conservative)."""
     (ca, ra), (cb, rb) = a, b
-    da, db = ca - eye, cb - eye
+    if view.point is None:  # parallel projection along the direction
+        d = view.direction
+        off = (cb - ca) - np.dot(cb - ca, d) * d
+        return float(np.linalg.norm(off)) < ra + rb
+    da, db = ca - view.point, cb - view.point
     la, lb = float(np.linalg.norm(da)), float(np.linalg.norm(db))
     if la <= ra or lb <= rb:
         return True
@@ -91,63 +116,78 @@ def overlap_seen_from(eye, a, b) -> bool:
     return angle < math.asin(min(1.0, ra / la)) + math.asin(min(1.0, rb / lb))
 
 
-def can_hide(eye, front, back) -> bool:
-    """Whether mesh ``front`` can lie between ``eye`` and part of mesh ``back``
-    (conservative): their spheres overlap as seen from the eye, ``front`` is
-    not wholly farther than ``back``, and if ``front`` is planar, ``back`` is
-    not wholly on the eye's side of its plane."""
+def can_hide(view: Viewpoint, front, back) -> bool:
+    """Whether mesh ``front`` can lie between the viewpoint and part of mesh
+    ``back`` (conservative): their spheres overlap as seen from it, ``front``
+    is not wholly farther than ``back``, and if ``front`` is planar, ``back``
+    is not wholly on the viewpoint's side of its plane."""
     (sf, _, plane), (sb, corners_b, _) = front, back
-    if not overlap_seen_from(eye, sf, sb):
+    if not overlap_seen_from(view, sf, sb):
         return False
     (cf, rf), (cb, rb) = sf, sb
-    if np.linalg.norm(cf - eye) - rf > np.linalg.norm(cb - eye) + rb:
+    if view.depth(cf) - rf > view.depth(cb) + rb:
         return False
     if plane is not None:
         p0, n = plane
-        eye_side = float(np.dot(n, eye - p0))
+        eye_side = view.side(p0, n)
         back_sides = (corners_b - p0) @ n  # signed distances of back's bounding-box corners
         if eye_side != 0 and bool(np.all(back_sides * math.copysign(1.0, eye_side) > 0)):
-            return False  # back lies wholly on the eye's side of the plane
+            return False  # back lies wholly on the viewpoint's side of the plane
     return True
 
 
-def choose(terms, meshes, lights, cam_centre, tensors, moving) -> TermChoice:
-    """The terms to compute. ``tensors``: the resolved R, t, light_pos (numpy);
-    ``moving``: the set of resolved keys that are differentiated."""
+def choose(terms, meshes, lights, cameras, R, t, moving, rgb=True) -> TermChoice:
+    """The terms to compute.
+
+    Args:
+        lights: (index, kind, vector) per light and batch element (kind 0 point: its position,
+            1 directional: its direction, 2 ambient).
+        cameras: camera centres (one per view and batch element: the choice covers them all).
+        R, t: per pose (batch element) the resolved (M, 3, 3) and (M, 3) arrays (a list of them).
+        moving: the resolved keys (R, t, light_vec, cam_R, cam_t, ...) that are differentiated.
+        rgb: whether rgb is among the outputs (only it has shadows).
+    """
+    M = len(meshes)
+    casting = [(i, kind, vec) for i, kind, vec in lights if kind in (0, 1)]
+    placements = [_placed(meshes, Rb, tb) for Rb, tb in zip(R, t)]
     if terms == "interior":
         return TermChoice(False, False, ["terms='interior': boundary terms switched off"])
-    R, t, light_pos = tensors
-    M = len(meshes)
     if terms in ("all", "primary", "shadow"):
-        shadow = terms != "primary" and bool(lights)
-        placed = _placed(meshes, R, t)
-        crossing = [] if terms == "shadow" else [(i, j) for i in range(M) for j in range(i + 1, M)
-                                                 if boxes_overlap(placed[i][1], placed[j][1])]
-        return TermChoice(terms != "shadow", shadow, [f"terms={terms!r}: chosen by the caller"]
-                          + ([] if lights or terms == "primary" else ["no lights: no shadow edges"]),
-                          intersections=crossing)
-    mesh_moves = any(k in moving for k in _MESH_POSE)
-    geometry_moves = mesh_moves or any(k in moving for k in _CAMERA_POSE)
-    lights_move = "light_pos" in moving
+        shadow = terms != "primary" and bool(casting) and rgb
+        crossing = [] if terms == "shadow" else sorted({(i, j) for placed in placements for i in range(M)
+                                                        for j in range(i + 1, M) if boxes_overlap(placed[i][1], placed[j][1])})
+        notes = [f"terms={terms!r}: chosen by the caller"]
+        if terms != "primary" and not casting:
+            notes.append("no point or directional lights: no shadow edges")
+        if terms != "primary" and not rgb:
+            notes.append("shadow: off, only rgb has shadows (none requested)")
+        return TermChoice(terms != "shadow", shadow, notes, intersections=crossing)
+    mesh_moves = any(k in moving for k in MESH_POSE)
+    geometry_moves = mesh_moves or any(k in moving for k in CAMERA_POSE)
+    lights_move = "light_vec" in moving
     if not (geometry_moves or lights_move):
-        return TermChoice(False, False, ["no pose or light position is differentiated: boundaries do not move"])
-    placed = _placed(meshes, R, t)
+        return TermChoice(False, False, ["no pose or light position/direction is differentiated: boundaries do not move"])
     concave = [i for i, m in enumerate(meshes) if not (m.bvh.is_convex or m.bvh.is_planar)]
     reasons = []
 
-    def hiders(eye):
-        """Meshes that can hide another (or themselves) seen from eye, and the pairs (front, back)."""
-        pairs = [(i, j) for i in range(M) for j in range(M) if i != j and can_hide(eye, placed[i], placed[j])]
+    def hiders(view):
+        """Meshes that can hide another (or themselves) seen from the viewpoint, and the pairs (front, back)."""
+        pairs = sorted({(i, j) for placed in placements for i in range(M) for j in range(M)
+                        if i != j and can_hide(view, placed[i], placed[j])})
         return [i in concave or any(p[0] == i for p in pairs) for i in range(M)], pairs
 
-    primary, primary_meshes, crossing = False, None, []
+    primary, primary_meshes, crossing = False, [False] * M, []
     if geometry_moves:
-        primary_meshes, pairs = hiders(cam_centre)
+        for c in cameras:
+            flags, pairs = hiders(Viewpoint(point=c))
+            primary_meshes = [a or b for a, b in zip(primary_meshes, flags)]
+            reasons += [f"primary: mesh {i} can hide mesh {j} in the view" for i, j in pairs
+                        if f"primary: mesh {i} can hide mesh {j} in the view" not in reasons]
+        reasons = [f"primary: mesh {i} is not convex, it can hide parts of itself" for i in concave] + reasons
         primary = any(primary_meshes)
-        reasons += [f"primary: mesh {i} is not convex, it can hide parts of itself" for i in concave]
-        reasons += [f"primary: mesh {i} can hide mesh {j} in the view" for i, j in pairs]
         if mesh_moves:  # a curve where two meshes meet moves with neither; the camera alone moves it like both
-            crossing = [(i, j) for i in range(M) for j in range(i + 1, M) if boxes_overlap(placed[i][1], placed[j][1])]
+            crossing = sorted({(i, j) for placed in placements for i in range(M) for j in range(i + 1, M)
+                               if boxes_overlap(placed[i][1], placed[j][1])})
             reasons += [f"primary: meshes {i} and {j} may pass through each other (their boxes overlap): "
                         "their intersection curve is sampled" for i, j in crossing]
         if not (primary or crossing):
@@ -157,19 +197,38 @@ def choose(terms, meshes, lights, cam_centre, tensors, moving) -> TermChoice:
         reasons.append("primary: off, no mesh or camera pose is differentiated")
 
     shadow, shadow_meshes = False, None
-    if not lights:
-        reasons.append("shadow: off, no lights")
+    if not rgb:
+        reasons.append("shadow: off, only rgb has shadows (no rgb output)")
+    elif not casting:
+        reasons.append("shadow: off, no point or directional lights")
     elif not (mesh_moves or lights_move):
         reasons.append("shadow: off, only the camera moves (shadows stay on their receivers)")
     else:
         shadow_meshes = [False] * M
-        for li, p in enumerate(light_pos):
-            casters, pairs = hiders(p)
+        for li, kind, vec in casting:
+            view = Viewpoint(point=vec) if kind == 0 else Viewpoint(direction=vec)
+            casters, pairs = hiders(view)
             shadow_meshes = [a or b for a, b in zip(shadow_meshes, casters)]
-            reasons += [f"shadow: light {li}, mesh {i} is not convex, it can shadow itself" for i in concave]
-            reasons += [f"shadow: light {li}, mesh {i} can shadow mesh {j}" for i, j in pairs]
+            for r in [f"shadow: light {li}, mesh {i} is not convex, it can shadow itself" for i in concave] + \
+                    [f"shadow: light {li}, mesh {i} can shadow mesh {j}" for i, j in pairs]:
+                if r not in reasons:
+                    reasons.append(r)
         shadow = any(shadow_meshes)
         if not shadow:
             reasons.append("shadow: off, no mesh can cast a shadow on another or on itself")
-    return TermChoice(primary or bool(crossing), shadow, reasons,
-                      primary_meshes if primary else [False] * M, shadow_meshes if shadow else None, crossing)
+    return TermChoice(primary or bool(crossing), shadow, reasons, primary_meshes,
+                      shadow_meshes if shadow else None, crossing)
+
+
+def choose_for_call(call) -> TermChoice:
+    """choose() for a kernel call (torchigd._op._Call): its meshes, lights, views and differentiated inputs."""
+    from ._op import TENSORS
+
+    v = call.values
+    c = call.config
+    moving = {k for k, need in zip(TENSORS, call.needs or []) if need}
+    lights = [(l, kind, v["light_vec"][b, l].numpy()) for b in range(call.batch) for l, kind in enumerate(c.light_kinds)]
+    cameras = v["cam_t"].reshape(-1, 3).numpy()
+    R = [r.numpy() for r in v["R"]]
+    t = [x.numpy() for x in v["t"]]
+    return choose(c.terms, call.meshes, lights, cameras, R, t, moving, rgb="rgb" in c.outputs)

@@ -1,0 +1,551 @@
+"""The render as torch operators.
+
+Three ``torch.library.custom_op`` kernels (opaque to ``torch.compile``, with
+fake shapes for tracing and vmap rules for ``torch.func``) wrap the C++
+extension: ``torchigd::forward`` (the image), ``torchigd::backward`` (its
+vector-Jacobian product) and ``torchigd::jvp`` (Jacobian-vector products; a
+batch of tangents, as ``torch.func.jacfwd`` makes, runs as one K-tangent
+pass). ``Estimator``, a ``torch.autograd.Function`` with ``setup_context``,
+``jvp`` and ``vmap``, ties them together for autograd and ``torch.func``.
+
+Everything crossing the kernels is a tensor or a plain number: meshes and
+traced samples are referenced by integer ids into registries. The forward
+keeps its hits for the backward in a registry entry named by a token tensor;
+the backward frees it, and all kept hits together never exceed
+``SAMPLE_CACHE_MB`` (older entries are dropped and re-traced, bit-identically).
+"""
+from __future__ import annotations
+
+import itertools
+import threading
+import weakref
+from collections import OrderedDict
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from . import _checks
+
+F64 = torch.float64
+FILTERS = {"box": 0, "tent": 1, "gaussian": 2}
+OUTPUTS = ("rgb", "mask", "depth", "normal", "uv", "mesh_id", "face_id")
+# channels per float output, in the order the kernels lay them out
+CHANNELS = {"rgb": 3, "mask": 1, "depth": 1, "normal": 3, "uv": 2}
+
+# Numerical guards (README, "Limits and guarantees"); module constants so that
+# tests can measure their bias.
+GRAZING_COS = 1e-3      # |cos| of the view angle below which the area Jacobian is clamped
+LIGHT_RMIN_REL = 1e-4   # light distance clamp, relative to the size of the mesh hit
+RAY_EPS_REL = 1e-6      # shadow-ray offset, relative to the size of the mesh hit (plus float32 rounding)
+# Hits kept by forwards for their backward or jvp, all renders together; beyond
+# it the oldest are dropped (their backward re-traces). Memory stays bounded at any spp.
+SAMPLE_CACHE_MB = 128
+
+# the resolved tensors, in the kernels' order, and the params keys they come from (for messages)
+TENSORS = ("R", "t", "albedo", "light_vec", "light_I", "cam_R", "cam_t", "intr", "background")
+SOURCE = {"R": "params['rotation']", "t": "params['translation']", "albedo": "params['albedo']",
+          "light_vec": "params['light_position'] / ['light_direction'] (or the lights)",
+          "light_I": "params['light_intensity'] (or the lights)", "cam_R": "params['camera_rotation']",
+          "cam_t": "params['camera_translation'] (or the camera)",
+          "intr": "params['camera_focal'] / ['camera_principal'] (or the camera)", "background": "background"}
+_BOUNDS = {"t": _checks.MAX_COORD, "light_vec": _checks.MAX_COORD, "cam_t": _checks.MAX_COORD,
+           "intr": 1e12, "albedo": _checks.MAX_RADIOMETRIC, "light_I": _checks.MAX_RADIOMETRIC,
+           "background": _checks.MAX_RADIOMETRIC}
+_NON_NEGATIVE = ("albedo", "light_I")
+
+
+class Config(NamedTuple):
+    """What a call renders, apart from the tensors: plain values only (they
+    become constants of a compiled graph)."""
+
+    mesh_ids: tuple       # Mesh uids (scene.mesh_by_uid)
+    light_kinds: tuple    # 0 point, 1 directional, 2 ambient
+    width: int
+    height: int
+    spp: int
+    filter: int
+    outputs: tuple        # names from OUTPUTS
+    threads: int
+    terms: str
+    edge_spp: float
+    out_dtype: str        # "float16" / "bfloat16" / "float32" / "float64"
+    records: int = 0      # shade(): the id of the traced samples (0: render)
+    mesh_grad: tuple = ()  # per mesh: whether its parameters may be differentiated (empty: all)
+
+    @property
+    def channels(self) -> int:
+        return sum(CHANNELS[o] for o in self.outputs if o in CHANNELS)
+
+    def flags(self) -> list:
+        return [o in self.outputs for o in ("rgb", "mask", "depth", "normal", "uv")] + [
+            "mesh_id" in self.outputs or "face_id" in self.outputs]
+
+
+def _encode(c: Config) -> tuple:
+    """A Config as the kernels' arguments (custom ops take ints, floats, bools and strings)."""
+    ints = [c.width, c.height, c.spp, c.filter, c.threads, c.records] + [int(f) for f in c.flags()]
+    return list(c.mesh_ids), list(c.light_kinds), ints, [float(c.edge_spp)], f"{c.terms}|{c.out_dtype}", \
+        [bool(x) for x in c.mesh_grad]
+
+
+def _decode(mesh_ids, light_kinds, ints, floats, strings, mesh_grad) -> Config:
+    width, height, spp, filt, threads, records = ints[:6]
+    flags = ints[6:12]
+    outputs = tuple(o for o, on in zip(("rgb", "mask", "depth", "normal", "uv"), flags[:5]) if on)
+    if flags[5]:
+        outputs += ("mesh_id", "face_id")
+    terms, out_dtype = strings.split("|")
+    return Config(tuple(mesh_ids), tuple(light_kinds), width, height, spp, filt, outputs, threads, terms, floats[0],
+                  out_dtype, records, tuple(mesh_grad))
+
+
+# ---- registries --------------------------------------------------------------------------------
+
+_lock = threading.Lock()
+_tokens = itertools.count(1)
+_caches: "OrderedDict[int, object]" = OrderedDict()  # token -> SampleCache, oldest first
+_records: "weakref.WeakValueDictionary[int, object]" = weakref.WeakValueDictionary()
+_record_ids = itertools.count(1)
+
+
+def register_records(samples) -> int:
+    """An id for traced samples (torchigd.Samples), for shade()."""
+    with _lock:
+        rid = next(_record_ids)
+        _records[rid] = samples
+        return rid
+
+
+def _keep(cache) -> int:
+    """Registers a forward's kept hits; drops the oldest beyond SAMPLE_CACHE_MB in total."""
+    with _lock:
+        token = next(_tokens)
+        _caches[token] = cache
+        budget = SAMPLE_CACHE_MB * 2**20
+        total = sum(c.bytes for c in _caches.values())
+        while total > budget and len(_caches) > 1:
+            _, old = _caches.popitem(last=False)
+            total -= old.bytes
+        return token
+
+
+def _cache(token: int):
+    with _lock:
+        return _caches.get(int(token))
+
+
+def _release(token: int) -> None:
+    with _lock:
+        _caches.pop(int(token), None)
+
+
+def cached_bytes() -> int:
+    """Bytes of hits kept by forwards awaiting their backward (all renders)."""
+    with _lock:
+        return sum(c.bytes for c in _caches.values())
+
+
+def _tracer():
+    from . import _tracer as t
+
+    return t
+
+
+# ---- the kernels' work, on concrete tensors ---------------------------------------------------------
+
+class _Call:
+    """One kernel call: the meshes, settings and arrays the C++ code takes."""
+
+    def __init__(self, config: Config, seed: int, tensors, textures, vcolors, needs=None, moving=None):
+        from .scene import mesh_by_uid
+
+        self.config = config
+        self.seed = seed
+        self.meshes = [mesh_by_uid(u) for u in config.mesh_ids]
+        self.values = {k: v.detach().to(device="cpu", dtype=F64).contiguous() for k, v in zip(TENSORS, tensors)}
+        self.textures = [None if x.numel() == 0 else x.detach().to(device="cpu", dtype=F64).contiguous()
+                         for x in textures]
+        self.vcolors = [None if x.numel() == 0 else x.detach().to(device="cpu", dtype=F64).contiguous()
+                        for x in vcolors]
+        self.needs = needs  # per input (TENSORS, textures, vcolors): whether its gradient is wanted
+        self.moving = moving  # resolved keys differentiated (the boundary terms' decision)
+        self._check()
+
+    def _check(self):
+        """Values are checked here, once, where they are concrete (also under torch.compile and vmap)."""
+        for k, v in self.values.items():
+            if not bool(torch.isfinite(v).all()):
+                raise ValueError(f"{SOURCE[k]}: contains NaN or Inf")
+            if k in _BOUNDS:
+                _checks.bounded(v, SOURCE[k], _BOUNDS[k])
+            if k in _NON_NEGATIVE and bool((v < 0).any()):
+                raise ValueError(f"{SOURCE[k]}: must be non-negative")
+        if bool((self.values["intr"][..., :2] <= 0).any()):
+            raise ValueError("params['camera_focal']: focal lengths must be positive")
+        for name, arrays in (("params['texture']", self.textures), ("params['vertex_colors']", self.vcolors)):
+            for m, a in enumerate(arrays):
+                if a is not None and not bool(torch.isfinite(a).all()):
+                    raise ValueError(f"{name}: mesh {m}'s contains NaN or Inf")
+                if a is not None and bool((a < 0).any()):
+                    raise ValueError(f"{name}: mesh {m}'s colours must be non-negative")
+
+    @property
+    def batch(self) -> int:
+        return self.values["R"].shape[0]
+
+    def element(self, b: int) -> "_Call":
+        """The same call for batch element b alone (shade() evaluates one pose at a time)."""
+        one = object.__new__(_Call)
+        one.__dict__.update(self.__dict__)
+        one.values = {k: v[b:b + 1] for k, v in self.values.items()}
+        return one
+
+    def arrays(self) -> dict:
+        return {k: v.numpy() for k, v in self.values.items()}
+
+    def looks(self, grads=False) -> list:
+        T = _tracer()
+        out = []
+        for m, mesh in enumerate(self.meshes):
+            tex = self.textures[m] if self.textures[m] is not None else mesh.texture
+            vc = self.vcolors[m] if self.vcolors[m] is not None else mesh.vertex_colors
+            if isinstance(tex, Tensor):
+                tex = tex.numpy()
+            if isinstance(vc, Tensor):
+                vc = vc.numpy()
+            need_t = need_v = False
+            if grads and self.needs is not None:
+                need_t = self.needs[len(TENSORS) + m]
+                need_v = self.needs[len(TENSORS) + len(self.meshes) + m]
+            out.append(T.Look(corner_uv=mesh.corner_uv, corner_normal=mesh.corner_normals, face_color=mesh.face_colors,
+                              vertex_color=vc, texture=tex if mesh.corner_uv is not None else None,
+                              nearest=mesh.texture_filter == "nearest", grad_texture=need_t, grad_vertex_color=need_v))
+        return out
+
+    def settings(self, boundary: bool):
+        from .terms import choose_for_call
+
+        c = self.config
+        choice = choose_for_call(self) if boundary else None
+        scene_grad = self.needs is None or any(self.needs[i] for i, k in enumerate(TENSORS)
+                                               if k in ("light_vec", "light_I", "cam_R", "cam_t", "intr", "background"))
+        return _tracer().Settings(
+            width=c.width, height=c.height, filter=c.filter, spp=c.spp, seed=self.seed & (2**64 - 1),
+            channels=c.flags(), light_kinds=list(c.light_kinds), pivots=np.stack([m.pivot for m in self.meshes]),
+            mesh_size=[m.size for m in self.meshes], light_rmin_rel=LIGHT_RMIN_REL, ray_eps_rel=RAY_EPS_REL,
+            grazing_cos=GRAZING_COS, threads=c.threads, mesh_grad=[1 if g else 0 for g in c.mesh_grad],
+            scene_grad=scene_grad, primary_edges=bool(choice and choice.primary),
+            shadow_edges=bool(choice and choice.shadow), edge_spp=float(c.edge_spp),
+            primary_meshes=_mask(choice.primary_meshes if choice else None),
+            shadow_meshes=_mask(choice.shadow_meshes if choice else None),
+            intersection_pairs=[i for pair in (choice.intersections if choice else []) for i in pair])
+
+    def bvhs(self):
+        return [m.bvh for m in self.meshes]
+
+    def records(self):
+        samples = _records.get(self.config.records)
+        if samples is None:
+            raise ValueError("samples: the traced samples no longer exist")
+        return samples.records
+
+
+def _mask(flags):
+    """Per-mesh flags for the C++ Settings; an empty list means every mesh."""
+    return [] if flags is None else [1 if f else 0 for f in flags]
+
+
+_DTYPES = {"float16": torch.float16, "bfloat16": torch.bfloat16, "float32": torch.float32, "float64": torch.float64}
+
+
+def out_dtype(config: Config) -> torch.dtype:
+    return _DTYPES[config.out_dtype]
+
+
+def _image_shape(config: Config, B: int, V: int) -> tuple:
+    return (B, V, config.height, config.width, config.channels)
+
+
+def _forward_impl(call: _Call, keep: bool):
+    c = call.config
+    dtype = out_dtype(c)
+    float32 = dtype != F64
+    if c.records:
+        looks = call.looks()
+        img = torch.stack([torch.from_numpy(_tracer().shade_image(call.records(), call.settings(False),
+                                                                  call.element(b).arrays(), looks))
+                           for b in range(call.batch)])
+        ids, cache = None, None
+    else:
+        budget = int(SAMPLE_CACHE_MB * 2**20) if keep else 0
+        img, ids, cache = _tracer().render_image(call.bvhs(), call.settings(False), call.arrays(), call.looks(),
+                                                 budget, float32)
+        img = torch.from_numpy(img)
+    out = img.to(dtype)
+    if not bool(torch.isfinite(out).all()):
+        top = float(img.abs().max())
+        raise ValueError(f"params: the image (largest value {top:.3g}) does not fit in {dtype}; use float64 "
+                         "params or dimmer lights")
+    token = _keep(cache) if cache is not None else 0
+    ids = torch.from_numpy(ids) if ids is not None else torch.empty(0, dtype=torch.int32)
+    return out, ids, torch.tensor(token, dtype=torch.int64)
+
+
+def _backward_impl(call: _Call, grad: Tensor, token: int, release: bool = True):
+    g = np.ascontiguousarray(grad.detach().to(device="cpu", dtype=F64).numpy())
+    if not np.all(np.isfinite(g)):
+        raise ValueError("grad_output: the gradient flowing into render contains NaN or Inf")
+    looks = call.looks(grads=True)
+    if call.config.records:
+        parts = [_tracer().shade_gradient(call.records(), call.settings(False), call.element(b).arrays(), looks, g[b])
+                 for b in range(call.batch)]
+        grads = {k: np.concatenate([p[0][k] for p in parts]) for k in TENSORS}
+        agrads = [tuple(None if parts[0][1][m][kind] is None else sum(p[1][m][kind] for p in parts)
+                        for kind in range(2)) for m in range(len(call.meshes))]
+    else:
+        grads, agrads = _tracer().render_gradient(call.bvhs(), call.settings(True), call.arrays(), looks, g,
+                                                  _cache(token))
+        if release:
+            _release(token)
+    limit = torch.finfo(out_dtype(call.config)).max
+    out = []
+    for k in TENSORS:
+        v = torch.from_numpy(grads[k])
+        if not bool(torch.isfinite(v).all()) or float(v.abs().max()) > limit:
+            raise ValueError(f"{SOURCE[k]}: its gradient (largest |value| {float(v.abs().max()):.3g}) overflows "
+                             f"{call.config.out_dtype}; use float64 params or a smaller loss scale")
+        out.append(v)
+    for kind, arrays in enumerate((call.textures, call.vcolors)):
+        for m, mesh in enumerate(call.meshes):
+            a = agrads[m][kind]
+            ref = arrays[m]
+            if a is None or ref is None:
+                out.append(torch.zeros(0, dtype=F64) if ref is None else torch.zeros_like(ref))
+            else:
+                out.append(torch.from_numpy(a).reshape(ref.shape))
+    return out
+
+
+def _tangent_arrays(call: _Call, tangents, K: int) -> tuple:
+    """The tangents (each with a leading K) as the C++ arrays, and the appearance tangents."""
+    d = {k: np.ascontiguousarray(t.detach().to(device="cpu", dtype=F64).reshape((K,) + call.values[k].shape).numpy())
+         for k, t in zip(TENSORS, tangents[:len(TENSORS)])}
+    M = len(call.meshes)
+    rest = tangents[len(TENSORS):]
+    looks = None
+    if any(t.numel() for t in rest):
+        looks = []
+        for k in range(K):
+            per = []
+            for m in range(M):
+                tex, vc = rest[m], rest[M + m]
+                per.append((tex.detach().to(F64).reshape((K, -1))[k].numpy() if tex.numel() else None,
+                            vc.detach().to(F64).reshape((K, -1))[k].numpy() if vc.numel() else None))
+            looks.append(per)
+    return d, looks
+
+
+def _jvp_impl(call: _Call, token: int, tangents, K: int):
+    d, look_t = _tangent_arrays(call, tangents, K)
+    if call.config.records:
+        looks = call.looks()
+        img = torch.stack([torch.from_numpy(_tracer().shade_tangent(
+            call.records(), call.settings(False), call.element(b).arrays(), looks,
+            {k: np.ascontiguousarray(v[:, b:b + 1]) for k, v in d.items()}, look_t)) for b in range(call.batch)], 1)
+    else:
+        img = torch.from_numpy(_tracer().render_tangent(call.bvhs(), call.settings(True), call.arrays(), call.looks(),
+                                                        d, look_t, _cache(token)))
+    return img.to(out_dtype(call.config))
+
+
+# ---- custom ops ----------------------------------------------------------------------------------
+
+@torch.library.custom_op("torchigd::forward", mutates_args=())
+def _forward_op(tensors: list[Tensor], textures: list[Tensor], vcolors: list[Tensor], seed: int, keep: bool,
+                mesh_ids: list[int], light_kinds: list[int], ints: list[int], floats: list[float], strings: str,
+                mesh_grad: list[bool]) -> tuple[Tensor, Tensor, Tensor]:
+    config = _decode(mesh_ids, light_kinds, ints, floats, strings, mesh_grad)
+    return _forward_impl(_Call(config, seed, tensors, textures, vcolors), keep)
+
+
+@_forward_op.register_fake
+def _(tensors, textures, vcolors, seed, keep, mesh_ids, light_kinds, ints, floats, strings, mesh_grad):
+    config = _decode(mesh_ids, light_kinds, ints, floats, strings, mesh_grad)
+    B, V = tensors[0].shape[0], tensors[5].shape[1]
+    img = tensors[0].new_empty(_image_shape(config, B, V), dtype=out_dtype(config))
+    ids = tensors[0].new_empty((B, V, config.height, config.width, 2) if config.flags()[5] else (0,), dtype=torch.int32)
+    return img, ids, tensors[0].new_empty((), dtype=torch.int64)
+
+
+@torch.library.custom_op("torchigd::backward", mutates_args=())
+def _backward_op(grad: Tensor, token: Tensor, tensors: list[Tensor], textures: list[Tensor], vcolors: list[Tensor],
+                 seed: int, mesh_ids: list[int], light_kinds: list[int], ints: list[int], floats: list[float],
+                 strings: str, mesh_grad: list[bool], needs: list[bool]) -> list[Tensor]:
+    config = _decode(mesh_ids, light_kinds, ints, floats, strings, mesh_grad)
+    call = _Call(config, seed, tensors, textures, vcolors, needs=needs)
+    return _backward_impl(call, grad, int(token))
+
+
+@_backward_op.register_fake
+def _(grad, token, tensors, textures, vcolors, seed, mesh_ids, light_kinds, ints, floats, strings, mesh_grad, needs):
+    return [torch.empty_like(t, dtype=F64) for t in list(tensors) + list(textures) + list(vcolors)]
+
+
+@torch.library.register_vmap("torchigd::backward")
+def _(info, in_dims, grad, token, tensors, textures, vcolors, seed, mesh_ids, light_kinds, ints, floats, strings,
+      mesh_grad, needs):
+    """Many cotangents at once (torch.func.jacrev): the kept hits serve all of them."""
+    if any(d is not None for d in in_dims[1:5] for d in ([d] if not isinstance(d, (list, tuple)) else d)):
+        raise ValueError("torch.func: vmap over the scene itself inside a backward is not supported; vmap the "
+                         "render (the batch runs as one call) or the cotangents")
+    config = _decode(mesh_ids, light_kinds, ints, floats, strings, mesh_grad)
+    call = _Call(config, seed, tensors, textures, vcolors, needs=needs)
+    g = grad.movedim(in_dims[0], 0)
+    parts = [_backward_impl(call, g[k], int(token), release=False) for k in range(g.shape[0])]
+    _release(int(token))
+    return [torch.stack([p[i] for p in parts]) for i in range(len(parts[0]))], [0] * len(parts[0])
+
+
+@torch.library.custom_op("torchigd::jvp", mutates_args=())
+def _jvp_op(token: Tensor, tensors: list[Tensor], textures: list[Tensor], vcolors: list[Tensor],
+            tangents: list[Tensor], seed: int, mesh_ids: list[int], light_kinds: list[int], ints: list[int],
+            floats: list[float], strings: str, mesh_grad: list[bool], moving: list[bool]) -> Tensor:
+    config = _decode(mesh_ids, light_kinds, ints, floats, strings, mesh_grad)
+    call = _Call(config, seed, tensors, textures, vcolors, needs=moving)
+    return _jvp_impl(call, int(token), tangents, 1)[0]
+
+
+@_jvp_op.register_fake
+def _(token, tensors, textures, vcolors, tangents, seed, mesh_ids, light_kinds, ints, floats, strings, mesh_grad,
+      moving):
+    config = _decode(mesh_ids, light_kinds, ints, floats, strings, mesh_grad)
+    return tensors[0].new_empty(_image_shape(config, tensors[0].shape[0], tensors[5].shape[1]), dtype=out_dtype(config))
+
+
+@torch.library.register_vmap("torchigd::jvp")
+def _(info, in_dims, token, tensors, textures, vcolors, tangents, seed, mesh_ids, light_kinds, ints, floats, strings,
+      mesh_grad, moving):
+    """K tangents at once (torch.func.jacfwd, torchigd.jacobian): one pass shares the trace and each sample's evaluation."""
+    if any(d is not None for group in in_dims[1:4] for d in group):
+        raise ValueError("torch.func: vmap over the scene itself inside a jvp is not supported; vmap the render "
+                         "(the batch runs as one call) or the tangents")
+    config = _decode(mesh_ids, light_kinds, ints, floats, strings, mesh_grad)
+    call = _Call(config, seed, tensors, textures, vcolors, needs=moving)
+    K = info.batch_size
+    ts = [(t.movedim(d, 0) if d is not None else t.expand((K,) + t.shape)) for t, d in zip(tangents, in_dims[4])]
+    return _jvp_impl(call, int(token), ts, K), 0
+
+
+# ---- autograd ----------------------------------------------------------------------------------
+
+class _NoSecondOrder(torch.autograd.Function):
+    """Identity on a first derivative; differentiating it again raises. The
+    kernels' derivatives are not themselves differentiable, and treating them
+    as constants would make Hessians silently wrong wherever part of the chain
+    runs in torch (the rotation's Rodrigues map, say)."""
+
+    @staticmethod
+    def forward(g, *anchors):
+        return g.clone()
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        pass
+
+    @staticmethod
+    def backward(ctx, _):
+        raise RuntimeError("torchigd.render: second-order derivatives (create_graph=True followed by another "
+                           "backward, torch.func.hessian) are not supported; the first derivative is exact, use "
+                           "it with torchigd.optim.LevenbergMarquardt (Gauss-Newton) instead of Newton steps")
+
+    @staticmethod
+    def jvp(ctx, *_):
+        _NoSecondOrder.backward(ctx, None)
+
+    @staticmethod
+    def vmap(info, in_dims, g, *anchors):
+        return _NoSecondOrder.apply(g, *anchors), in_dims[0]
+
+
+def _guard(grads, anchors):
+    anchors = [a for a in anchors if isinstance(a, Tensor) and a.numel()]
+    return [None if g is None else _NoSecondOrder.apply(g, *anchors) for g in grads]
+
+
+class Estimator(torch.autograd.Function):
+    """The estimator R(t; t0) (METHOD.md section 3) as a differentiable
+    function of the resolved scene tensors (TENSORS, then per-mesh textures
+    and vertex colours: empty tensors where the mesh's own are used) ->
+    ((B, V, H, W, C) image, ids, token). Without ``jvp``: torch.compile traces
+    this class; eager code uses EstimatorJvp."""
+
+    @staticmethod
+    def forward(config, seed, keep, *inputs):
+        n, M = len(TENSORS), len(config.mesh_ids)
+        enc = _encode(config)
+        with torch.no_grad():
+            return _forward_op(list(inputs[:n]), list(inputs[n:n + M]), list(inputs[n + M:]), seed, keep, *enc)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        config, seed, keep, *tensors = inputs
+        ctx.config, ctx.seed = config, seed
+        ctx.save_for_backward(output[2], *tensors)
+        ctx.save_for_forward(output[2], *tensors)
+        ctx.mark_non_differentiable(output[1], output[2])
+
+    @staticmethod
+    def backward(ctx, grad_image, _ids, _token):
+        token, *tensors = ctx.saved_tensors
+        config = ctx.config
+        n, M = len(TENSORS), len(config.mesh_ids)
+        needs = list(ctx.needs_input_grad[3:])
+        with torch.no_grad():
+            grads = _backward_op(grad_image.contiguous(), token, tensors[:n], tensors[n:n + M], tensors[n + M:],
+                                 ctx.seed, *_encode(config), needs)
+        grads = [g.to(t.dtype) if need else None for g, t, need in zip(grads, tensors, needs)]
+        return (None, None, None, *_guard(grads, tensors))
+
+    @staticmethod
+    def vmap(info, in_dims, config, seed, keep, *inputs):
+        """vmap over the render: the vmapped axis joins the batch axis (one call, common random numbers)."""
+        n, M = len(TENSORS), len(config.mesh_ids)
+        K = info.batch_size
+        flat = []
+        for i, (x, d) in enumerate(zip(inputs, in_dims[3:])):
+            if i >= n:
+                if d is not None:
+                    raise ValueError("vmap: textures and vertex colours cannot be vmapped (they are shared by the batch)")
+                flat.append(x)
+                continue
+            x = x.movedim(d, 0) if d is not None else x.expand((K,) + x.shape)
+            flat.append(x.reshape((K * x.shape[1],) + x.shape[2:]))
+        fn = Estimator if torch.compiler.is_compiling() else EstimatorJvp
+        img, ids, token = fn.apply(config, seed, keep, *flat)
+        img = img.reshape((K, -1) + img.shape[1:])
+        ids = ids.reshape((K, -1) + ids.shape[1:]) if ids.numel() else ids
+        return (img, ids, token), (0, 0 if ids.numel() else None, None)
+
+
+class EstimatorJvp(Estimator):
+    """Estimator with forward mode (gradient_image, torch.func.jvp / jacfwd)."""
+
+    @staticmethod
+    def jvp(ctx, _config, _seed, _keep, *tangents):
+        token, *tensors = ctx.saved_tensors
+        config = ctx.config
+        n, M = len(TENSORS), len(config.mesh_ids)
+        ts = [torch.zeros_like(x, dtype=F64) if t is None else t for t, x in zip(tangents, tensors)]
+        moving = [t is not None for t in tangents]
+        with torch.no_grad():
+            img = _jvp_op(token, tensors[:n], tensors[n:n + M], tensors[n + M:], ts, ctx.seed, *_encode(config),
+                          moving)
+        return _guard([img], tensors)[0], None, None
+
+
+def apply(config: Config, seed: int, keep: bool, inputs):
+    """((B, V, H, W, C) image, ids, token) = the estimator at ``inputs``."""
+    fn = Estimator if torch.compiler.is_compiling() else EstimatorJvp
+    return fn.apply(config, seed, keep, *inputs)

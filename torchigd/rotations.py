@@ -1,0 +1,65 @@
+"""Rotations as torch code: axis-angle <-> matrix, batched over leading
+dimensions, differentiable, stable near 0 and near pi. ``params["rotation"]``
+and ``params["camera_rotation"]`` are axis-angle vectors (radians); these
+bring rotation matrices from OpenCV, scipy or PyTorch3D to that form."""
+from __future__ import annotations
+
+import torch
+
+# Below this angle (squared) Taylor series replace sin(t)/t and (1 - cos t)/t^2.
+_SMALL2 = 1e-8
+
+
+def axis_angle_to_matrix(w: torch.Tensor) -> torch.Tensor:
+    """Rodrigues' formula for (..., 3) axis-angle vectors: (..., 3, 3) rotation
+    matrices. Smooth at zero (a Taylor series below 1e-4 rad keeps the gradient finite)."""
+    w = torch.as_tensor(w)
+    if not w.is_floating_point():
+        w = w.to(torch.get_default_dtype())
+    if w.shape[-1:] != (3,):
+        raise ValueError(f"w: expected shape (..., 3) of axis-angle vectors, got {tuple(w.shape)}")
+    theta2 = (w * w).sum(-1)
+    small = theta2 < _SMALL2
+    safe2 = torch.where(small, torch.ones_like(theta2), theta2)
+    theta = safe2.sqrt()
+    a = torch.where(small, 1 - theta2 / 6 + theta2 * theta2 / 120, torch.sin(theta) / theta)
+    b = torch.where(small, 0.5 - theta2 / 24 + theta2 * theta2 / 720, (1 - torch.cos(theta)) / safe2)
+    zero = torch.zeros_like(w[..., 0])
+    K = torch.stack(
+        [zero, -w[..., 2], w[..., 1], w[..., 2], zero, -w[..., 0], -w[..., 1], w[..., 0], zero], dim=-1
+    ).reshape(w.shape[:-1] + (3, 3))
+    eye = torch.eye(3, dtype=w.dtype, device=w.device).expand_as(K)
+    return eye + a[..., None, None] * K + b[..., None, None] * (K @ K)
+
+
+def matrix_to_axis_angle(R: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) rotation matrices to (..., 3) axis-angle vectors (angle in [0, pi]).
+
+    Stable everywhere: near 0 the axis comes from the antisymmetric part with
+    a series for angle/sin(angle); near pi (where the antisymmetric part
+    vanishes) from the symmetric part R + R^T - (1 + cos) I = 2 (1 - cos) a a^T,
+    its sign fixed by the antisymmetric part. Pass proper rotations
+    (orthonormal, det +1)."""
+    R = torch.as_tensor(R)
+    if not R.is_floating_point():
+        R = R.to(torch.get_default_dtype())
+    if R.shape[-2:] != (3, 3):
+        raise ValueError(f"R: expected shape (..., 3, 3), got {tuple(R.shape)}")
+    skew = torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    cos = ((R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1) / 2).clamp(-1, 1)
+    sin = 0.5 * skew.norm(dim=-1)
+    angle = torch.atan2(sin, cos)
+    # away from pi: w = angle / (2 sin) * skew, with angle/sin -> 1 + angle^2/6 near 0
+    small = sin < 1e-6
+    ratio = torch.where(small, 1 + angle * angle / 6, angle / torch.where(small, torch.ones_like(sin), sin))
+    w_regular = 0.5 * ratio[..., None] * skew
+    # near pi: the axis from the symmetric part's largest column
+    sym = (R + R.transpose(-1, -2)) / 2 - cos[..., None, None] * torch.eye(3, dtype=R.dtype, device=R.device)
+    diag = torch.diagonal(sym, dim1=-2, dim2=-1)
+    k = diag.argmax(-1, keepdim=True)
+    col = torch.gather(sym, -1, k[..., None, :].expand(*sym.shape[:-1], 1))[..., 0]
+    axis = col / col.norm(dim=-1, keepdim=True).clamp_min(1e-300)
+    sign = torch.where((axis * skew).sum(-1) < 0, -torch.ones_like(sin), torch.ones_like(sin))
+    w_pi = (sign * angle)[..., None] * axis
+    near_pi = cos < -0.99
+    return torch.where(near_pi[..., None], w_pi, w_regular)
