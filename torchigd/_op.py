@@ -161,6 +161,10 @@ class _Call:
     def __init__(self, config: Config, seed: int, tensors, textures, vcolors, needs=None, moving=None):
         from .scene import mesh_by_uid
 
+        # the kernels only ever see plain tensors at first order; a tensor still wrapped by
+        # torch.func here means a transform over a derivative (jacrev of jacrev, hessian)
+        if any(_wrapped(x) for x in list(tensors) + list(textures) + list(vcolors)):
+            _no_second_order()
         self.config = config
         self.seed = seed
         self.meshes = [mesh_by_uid(u) for u in config.mesh_ids]
@@ -393,14 +397,31 @@ def _(grad, token, tensors, textures, vcolors, seed, mesh_ids, light_kinds, ints
     return [torch.empty_like(t, dtype=F64) for t in list(tensors) + list(textures) + list(vcolors)]
 
 
+def _fold(x, d, K):
+    """x with its vmapped axis d (None: not vmapped, broadcast) folded into the batch axis 0: (K * B, ...)."""
+    x = x.movedim(d, 0) if d is not None else x.expand((K,) + x.shape)
+    return x.reshape((K * x.shape[1],) + x.shape[2:])
+
+
+def _scene_vmapped(in_dims_tensors, in_dims_appearance) -> bool:
+    if any(d is not None for group in in_dims_appearance for d in group):
+        raise ValueError("vmap: textures and vertex colours cannot be vmapped (they are shared by the batch)")
+    return any(d is not None for d in in_dims_tensors)
+
+
 @torch.library.register_vmap("torchigd::backward")
 def _(info, in_dims, grad, token, tensors, textures, vcolors, seed, mesh_ids, light_kinds, ints, floats, strings,
       mesh_grad, needs):
-    """Many cotangents at once (torch.func.jacrev): the kept hits serve all of them."""
-    if any(d is not None for d in in_dims[1:5] for d in ([d] if not isinstance(d, (list, tuple)) else d)):
-        raise ValueError("torch.func: vmap over the scene itself inside a backward is not supported; vmap the "
-                         "render (the batch runs as one call) or the cotangents")
+    """Many cotangents at once (torch.func.jacrev): the kept hits serve all of them. A vmapped
+    scene (vmap of grad) was rendered as one folded batch: its backward is one folded call too."""
     config = _decode(mesh_ids, light_kinds, ints, floats, strings, mesh_grad)
+    K = info.batch_size
+    if _scene_vmapped(in_dims[2], in_dims[3:5]):
+        folded = [_fold(t, d, K) for t, d in zip(tensors, in_dims[2])]
+        call = _Call(config, seed, folded, textures, vcolors, needs=needs)
+        out = _backward_impl(call, _fold(grad, in_dims[0], K), int(token))
+        return [g.reshape((K, -1) + g.shape[1:]) if i < len(TENSORS) else g for i, g in enumerate(out)], \
+            [0] * len(TENSORS) + [None] * (len(out) - len(TENSORS))
     call = _Call(config, seed, tensors, textures, vcolors, needs=needs)
     g = grad.movedim(in_dims[0], 0)
     parts = [_backward_impl(call, g[k], int(token), release=False) for k in range(g.shape[0])]
@@ -427,13 +448,17 @@ def _(token, tensors, textures, vcolors, tangents, seed, mesh_ids, light_kinds, 
 @torch.library.register_vmap("torchigd::jvp")
 def _(info, in_dims, token, tensors, textures, vcolors, tangents, seed, mesh_ids, light_kinds, ints, floats, strings,
       mesh_grad, moving):
-    """K tangents at once (torch.func.jacfwd, torchigd.jacobian): one pass shares the trace and each sample's evaluation."""
-    if any(d is not None for group in in_dims[1:4] for d in group):
-        raise ValueError("torch.func: vmap over the scene itself inside a jvp is not supported; vmap the render "
-                         "(the batch runs as one call) or the tangents")
+    """K tangents at once (torch.func.jacfwd, torchigd.jacobian): one pass shares the trace and each
+    sample's evaluation. A vmapped scene (vmap of jvp) was rendered as one folded batch: so is its jvp."""
     config = _decode(mesh_ids, light_kinds, ints, floats, strings, mesh_grad)
-    call = _Call(config, seed, tensors, textures, vcolors, needs=moving)
     K = info.batch_size
+    if _scene_vmapped(in_dims[1], in_dims[2:4]):
+        folded = [_fold(t, d, K) for t, d in zip(tensors, in_dims[1])]
+        call = _Call(config, seed, folded, textures, vcolors, needs=moving)
+        ts = [_fold(t, d, K) if i < len(TENSORS) else t for i, (t, d) in enumerate(zip(tangents, in_dims[4]))]
+        img = _jvp_impl(call, int(token), ts, 1)[0]
+        return img.reshape((K, -1) + img.shape[1:]), 0
+    call = _Call(config, seed, tensors, textures, vcolors, needs=moving)
     ts = [(t.movedim(d, 0) if d is not None else t.expand((K,) + t.shape)) for t, d in zip(tangents, in_dims[4])]
     return _jvp_impl(call, int(token), ts, K), 0
 
@@ -469,7 +494,31 @@ class _NoSecondOrder(torch.autograd.Function):
         return _NoSecondOrder.apply(g, *anchors), in_dims[0]
 
 
+def _wrapped(x) -> bool:
+    try:
+        return bool(torch._C._functorch.is_functorch_wrapped_tensor(x))
+    except AttributeError:  # pragma: no cover
+        return False
+
+
+def _forward_transforms() -> int:
+    """How many torch.func forward-mode transforms (jvp, jacfwd) are active."""
+    if torch.compiler.is_compiling():
+        return 0
+    try:
+        stack = torch._C._functorch.get_interpreter_stack() or []
+    except AttributeError:  # pragma: no cover
+        return 0
+    return sum(1 for i in stack if i.key() == torch._C._functorch.TransformType.Jvp)
+
+
+def _no_second_order():
+    _NoSecondOrder.backward(None, None)
+
+
 def _guard(grads, anchors):
+    if torch.compiler.is_compiling():  # a compiled backward is not differentiable again anyway (torch says so)
+        return grads
     anchors = [a for a in anchors if isinstance(a, Tensor) and a.numel()]
     return [None if g is None else _NoSecondOrder.apply(g, *anchors) for g in grads]
 
@@ -498,6 +547,8 @@ class Estimator(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_image, _ids, _token):
+        if _forward_transforms():  # forward over reverse (torch.func.hessian)
+            _no_second_order()
         token, *tensors = ctx.saved_tensors
         config = ctx.config
         n, M = len(TENSORS), len(config.mesh_ids)
@@ -513,15 +564,8 @@ class Estimator(torch.autograd.Function):
         """vmap over the render: the vmapped axis joins the batch axis (one call, common random numbers)."""
         n, M = len(TENSORS), len(config.mesh_ids)
         K = info.batch_size
-        flat = []
-        for i, (x, d) in enumerate(zip(inputs, in_dims[3:])):
-            if i >= n:
-                if d is not None:
-                    raise ValueError("vmap: textures and vertex colours cannot be vmapped (they are shared by the batch)")
-                flat.append(x)
-                continue
-            x = x.movedim(d, 0) if d is not None else x.expand((K,) + x.shape)
-            flat.append(x.reshape((K * x.shape[1],) + x.shape[2:]))
+        _scene_vmapped(in_dims[3:3 + n], [in_dims[3 + n:]])
+        flat = [_fold(x, d, K) if i < n else x for i, (x, d) in enumerate(zip(inputs, in_dims[3:]))]
         fn = Estimator if torch.compiler.is_compiling() else EstimatorJvp
         img, ids, token = fn.apply(config, seed, keep, *flat)
         img = img.reshape((K, -1) + img.shape[1:])
@@ -534,6 +578,8 @@ class EstimatorJvp(Estimator):
 
     @staticmethod
     def jvp(ctx, _config, _seed, _keep, *tangents):
+        if _forward_transforms() > 1:  # forward over forward (jacfwd of jacfwd)
+            _no_second_order()
         token, *tensors = ctx.saved_tensors
         config = ctx.config
         n, M = len(TENSORS), len(config.mesh_ids)
@@ -547,5 +593,10 @@ class EstimatorJvp(Estimator):
 
 def apply(config: Config, seed: int, keep: bool, inputs):
     """((B, V, H, W, C) image, ids, token) = the estimator at ``inputs``."""
-    fn = Estimator if torch.compiler.is_compiling() else EstimatorJvp
-    return fn.apply(config, seed, keep, *inputs)
+    if torch.compiler.is_compiling():
+        if not any(x.requires_grad for x in inputs):  # nothing to differentiate: the kernel alone
+            n, M = len(TENSORS), len(config.mesh_ids)
+            return _forward_op(list(inputs[:n]), list(inputs[n:n + M]), list(inputs[n + M:]), seed, keep,
+                               *_encode(config))
+        return Estimator.apply(config, seed, keep, *inputs)
+    return EstimatorJvp.apply(config, seed, keep, *inputs)

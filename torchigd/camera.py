@@ -54,6 +54,9 @@ class Camera:
             raise ValueError("rotation: expected a proper rotation matrix (orthonormal, det +1)")
         self._rotation = _readonly(R)
         self._position = _readonly(_checks.bounded(_checks.vec3(position, "position"), "position", _checks.MAX_COORD))
+        # the render path reads torch, not numpy (so that torch.compile can trace it)
+        self._t = (torch.tensor(self._rotation), torch.tensor(self._position),
+                   torch.tensor([self.fx, self.fy, self.cx, self.cy], dtype=torch.float64))
 
     @property
     def rotation(self) -> np.ndarray:

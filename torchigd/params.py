@@ -229,6 +229,22 @@ def _appearance(key: str, value, meshes, want: str):
     return out
 
 
+def _constant_rgb(value) -> torch.Tensor:
+    """A scalar or 3 Python numbers (the background) as a tensor, in pure Python (traceable)."""
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        values = [float(value)] * 3
+    elif isinstance(value, (list, tuple)) and len(value) == 3 and all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) for x in value):
+        values = [float(x) for x in value]
+    else:
+        values = _checks.rgb(value, "background").tolist()  # numpy input: checked by the general path
+    if any(x != x or x in (float("inf"), float("-inf")) for x in values):
+        raise ValueError("background: contains NaN or Inf")
+    if any(x < 0 for x in values):
+        raise ValueError(f"background: must be non-negative, got {values}")
+    return torch.tensor(values, dtype=F64)
+
+
 def result_dtype(values) -> torch.dtype:
     """torch's promotion of the floating tensors among ``values`` (default dtype without any)."""
     dtype = None
@@ -253,8 +269,7 @@ def resolve(params, meshes, lights, cameras, background=0.0) -> Resolved:
             lists[k] = v
         else:
             values[k] = _tensor(v, f"params[{k!r}]")
-    bg = _tensor(background, "background") if isinstance(background, torch.Tensor) else torch.as_tensor(
-        _checks.rgb(background, "background"))
+    bg = _tensor(background, "background") if isinstance(background, torch.Tensor) else _constant_rgb(background)
     if bg.shape not in ((), (3,)):
         raise ValueError(f"background: expected a scalar or 3 values (RGB), got shape {tuple(bg.shape)}")
     textures = _appearance("texture", raw["texture"], meshes, "texture") if "texture" in raw else [None] * M
@@ -262,7 +277,11 @@ def resolve(params, meshes, lights, cameras, background=0.0) -> Resolved:
         if "vertex_colors" in raw else [None] * M
     every = list(values.values()) + [x for v in lists.values() for x in v if isinstance(x, torch.Tensor)] + \
         [x for x in textures + vcolors if x is not None] + ([bg] if isinstance(background, torch.Tensor) else [])
-    dtype = result_dtype(every)
+    # values that were not tensors (lists, numpy arrays) count as the default dtype, like Python numbers do
+    given = [raw[k] for k in raw] + ([background] if isinstance(background, torch.Tensor) else [])
+    dtype = result_dtype([x if isinstance(x, torch.Tensor) else torch.empty(0) for x in given
+                          if not (isinstance(x, (list, tuple)) and any(isinstance(e, torch.Tensor) for e in x))]
+                         + [x for v in lists.values() for x in v if isinstance(x, torch.Tensor)])
     device = next((v.device for v in every if isinstance(v, torch.Tensor)), torch.device("cpu"))
     for x in every:
         if isinstance(x, torch.Tensor) and x.device != device:
@@ -293,7 +312,7 @@ def resolve(params, meshes, lights, cameras, background=0.0) -> Resolved:
         if k in MESH_KEYS:
             mesh_rows.append(_rows_tracked(v, M) if B is None else [_tracked(v)] * M)
     defaults = {"translation": lambda m: torch.zeros(3, dtype=F64), "rotation": lambda m: torch.zeros(3, dtype=F64),
-                "albedo": lambda m: torch.tensor(meshes[m].albedo, dtype=F64)}
+                "albedo": lambda m: meshes[m]._albedo_t}
     for k, v in lists.items():
         rows, tracked = _per_mesh_list(k, v, meshes, defaults[k])
         items[k] = torch.stack([to64(r) for r in rows])
@@ -313,23 +332,23 @@ def resolve(params, meshes, lights, cameras, background=0.0) -> Resolved:
     R = axis_angle_to_matrix(batched(items["rotation"], (M, 3))) if "rotation" in items else \
         torch.eye(3, dtype=F64).expand(B, M, 3, 3)
     albedo = batched(items["albedo"], (M, 3)) if "albedo" in items else \
-        torch.as_tensor(np.stack([m.albedo for m in meshes]), dtype=F64).expand(B, M, 3)
-    vec = torch.as_tensor(np.array([l.vector for l in lights]).reshape(L, 3), dtype=F64).expand(B, L, 3)
+        torch.stack([m._albedo_t for m in meshes]).expand(B, M, 3)
+    vec = (torch.stack([l._t[0] for l in lights]) if L else torch.zeros(0, 3, dtype=F64)).expand(B, L, 3)
     for key, idx in (("light_position", point), ("light_direction", directional)):
         if key in items:
             rows = batched(items[key], (len(idx), 3))
             cols = [rows[:, idx.index(i)] if i in idx else vec[:, i] for i in range(L)]
             vec = torch.stack(cols, 1)
     light_I = batched(items["light_intensity"], (L, 3)) if "light_intensity" in items else \
-        torch.as_tensor(np.array([l.intensity for l in lights]).reshape(L, 3), dtype=F64).expand(B, L, 3)
-    cam_R = torch.as_tensor(np.stack([c.rotation for c in cameras]), dtype=F64).expand(B, V, 3, 3)
-    cam_t = torch.as_tensor(np.stack([c.position for c in cameras]), dtype=F64).expand(B, V, 3)
+        (torch.stack([l._t[1] for l in lights]) if L else torch.zeros(0, 3, dtype=F64)).expand(B, L, 3)
+    cam_R = torch.stack([c._t[0] for c in cameras]).expand(B, V, 3, 3)
+    cam_t = torch.stack([c._t[1] for c in cameras]).expand(B, V, 3)
     if "camera_rotation" in items:
         cam_R = axis_angle_to_matrix(batched(items["camera_rotation"], (V, 3))) @ cam_R
     if "camera_translation" in items:
         cam_t = cam_t + batched(items["camera_translation"], (V, 3))
-    focal = torch.as_tensor([[c.fx, c.fy] for c in cameras], dtype=F64).expand(B, V, 2)
-    principal = torch.as_tensor([[c.cx, c.cy] for c in cameras], dtype=F64).expand(B, V, 2)
+    intr0 = torch.stack([c._t[2] for c in cameras])
+    focal, principal = intr0[:, :2].expand(B, V, 2), intr0[:, 2:].expand(B, V, 2)
     if "camera_focal" in items:
         focal = batched(items["camera_focal"], (V, 2))
     if "camera_principal" in items:
@@ -338,6 +357,8 @@ def resolve(params, meshes, lights, cameras, background=0.0) -> Resolved:
     background = to64(bg).reshape(-1).expand(3).expand(B, 3)
     mesh_grad = tuple(any(rows[m] for rows in mesh_rows) for m in range(M))
     tensors = [R, t, albedo, vec, light_I, cam_R, cam_t, intr, background]
-    empty = torch.zeros(0, dtype=F64)
-    return Resolved([x.contiguous() for x in tensors], [empty if x is None else to64(x) for x in textures],
-                    [empty if x is None else to64(x) for x in vcolors], bool(sizes), dtype, device, mesh_grad)
+    def given(x):  # an empty tensor each (autograd.Function inputs must be distinct) where the mesh's own is used
+        return torch.zeros(0, dtype=F64) if x is None else to64(x)
+
+    return Resolved([x.contiguous() for x in tensors], [given(x) for x in textures], [given(x) for x in vcolors],
+                    bool(sizes), dtype, device, mesh_grad)

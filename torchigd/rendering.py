@@ -242,8 +242,9 @@ def shade(samples: Samples, params=None, *, outputs=None):
     if names != samples.config.outputs:
         raise ValueError(f"outputs: shade evaluates the outputs traced ({list(samples.config.outputs)}), got {list(names)}")
     r = resolve(params, samples.meshes, samples.lights, samples.cameras, samples.background)
-    config = samples.config._replace(records=samples.id, out_dtype=str(r.dtype).split(".")[-1],
-                                     mesh_grad=r.mesh_grad, terms="interior")
+    c = samples.config
+    config = Config(c.mesh_ids, c.light_kinds, c.width, c.height, c.spp, c.filter, c.outputs, c.threads, "interior",
+                    0.0, str(r.dtype).split(".")[-1], samples.id, tuple(r.mesh_grad))
     img, ids, _ = _op.apply(config, samples.seed, False, r.inputs())
     out = _split(img, ids, config, r.batched, samples.views, r.device)
     return out if outputs is not None else out["rgb"]

@@ -143,6 +143,7 @@ class Mesh:
                 raise ValueError("normals: contains zero vectors")
             self._normals = _frozen(self._normals / n, np.float32)
         self._corner_normals = None
+        self._albedo_t = torch.tensor(self.albedo, dtype=torch.float64)  # the render path reads torch, not numpy
         self._bounds = (self.vertices.min(axis=0), self.vertices.max(axis=0))
         diag = float(np.linalg.norm(self._bounds[1] - self._bounds[0]))
         self.size = diag if diag > 0 else max(1.0, float(np.abs(self.vertices).max()))  # offsets scale with it
@@ -330,6 +331,11 @@ def as_mesh_list(meshes) -> list[Mesh]:
     return [as_mesh(meshes, "meshes")]
 
 
+def _light_tensors(vector, intensity):
+    """(vector, intensity) as float64 tensors: the render path reads torch, not numpy."""
+    return torch.tensor(vector, dtype=torch.float64), torch.tensor(intensity, dtype=torch.float64)
+
+
 class PointLight:
     """An isotropic point light.
 
@@ -345,6 +351,7 @@ class PointLight:
         self.position = _frozen(_checks.bounded(_checks.vec3(position, "position"), "position", _checks.MAX_COORD))
         self.intensity = _frozen(_checks.bounded(_checks.rgb(intensity, "intensity"), "intensity",
                                                  _checks.MAX_RADIOMETRIC))
+        self._t = _light_tensors(self.position, self.intensity)
 
     @property
     def vector(self) -> np.ndarray:
@@ -373,6 +380,7 @@ class DirectionalLight:
         self.direction = _frozen(d / np.linalg.norm(d))
         self.intensity = _frozen(_checks.bounded(_checks.rgb(intensity, "intensity"), "intensity",
                                                  _checks.MAX_RADIOMETRIC))
+        self._t = _light_tensors(self.direction, self.intensity)
 
     @property
     def vector(self) -> np.ndarray:
@@ -391,6 +399,7 @@ class AmbientLight:
     def __init__(self, intensity=1.0):
         self.intensity = _frozen(_checks.bounded(_checks.rgb(intensity, "intensity"), "intensity",
                                                  _checks.MAX_RADIOMETRIC))
+        self._t = _light_tensors(np.zeros(3), self.intensity)
 
     @property
     def vector(self) -> np.ndarray:

@@ -1,0 +1,234 @@
+"""Issue 17: the Python layer. Memory after the backward, immutable cameras
+and meshes, EXR and PNG I/O, dtype rules, one decision for explain and
+render, one signature style, intersect as torch."""
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+import torchigd
+from torchigd import _op, io
+from torchigd.finite_differences import F64
+
+
+def _scene(size=16):
+    s = trimesh.creation.icosphere(subdivisions=3)
+    mesh = torchigd.Mesh(s.vertices, s.faces)
+    cam = torchigd.Camera.look_at((0.3, 0.2, 4), (0, 0, 0), fov=40, width=size, height=size)
+    return mesh, cam, [torchigd.PointLight((2, 3, 4), 30.0)]
+
+
+# ---- 1. kept hits are freed by the backward, and bounded in total -------------------------------------
+
+def test_the_backward_frees_the_kept_hits_and_pending_ones_stay_bounded():
+    mesh, cam, lights = _scene(32)
+    base = _op.cached_bytes()
+    t = torch.zeros(3, requires_grad=True)
+    img = torchigd.render(mesh, cam, {"translation": t}, lights=lights, spp=64)
+    assert _op.cached_bytes() > base
+    img.sum().backward()
+    assert _op.cached_bytes() == base  # the image is still alive, its hits are not
+    first = t.grad.clone()
+    t.grad = None
+    img2 = torchigd.render(mesh, cam, {"translation": t}, lights=lights, spp=64)
+    img2.sum().backward(retain_graph=True)
+    again = t.grad.clone()
+    img2.sum().backward()  # a second backward re-traces: bit-identical
+    assert torch.equal(first, again) and torch.equal(t.grad, 2 * again)
+    kept = [torchigd.render(mesh, cam, {"translation": t}, lights=lights, spp=1024) for _ in range(6)]
+    assert _op.cached_bytes() <= _op.SAMPLE_CACHE_MB * 2**20  # renders never differentiated: bounded in total
+    sum(k.sum() for k in kept).backward()  # their backwards still work (re-traced where dropped)
+    assert torch.isfinite(t.grad).all()
+
+
+def test_keeping_images_and_losses_after_backward_does_not_grow_memory():
+    code = """
+import resource, torch, trimesh, torchigd
+s = trimesh.creation.icosphere(subdivisions=4)
+mesh = torchigd.Mesh(s.vertices, s.faces)
+cam = torchigd.Camera.look_at((0, 0, 4), (0, 0, 0), fov=40, width=48, height=48)
+lights = [torchigd.PointLight((2, 3, 4), 30.0)]
+t = torch.zeros(3, requires_grad=True)
+log = []
+def rss():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+for i in range(10):
+    img = torchigd.render(mesh, cam, {"translation": t}, lights=lights, spp=1024)
+    loss = img.square().mean()
+    loss.backward()
+    log.append((img, loss))  # the usual logging pattern: outputs kept, hits freed
+    if i == 1:
+        start = rss()
+print(rss() - start)
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    growth = float(out.stdout.split()[-1])
+    assert growth < 100, growth  # was 110 MB per iteration
+
+
+# ---- 2. cameras and meshes cannot change behind the render's back --------------------------------------
+
+def test_cameras_and_meshes_are_immutable_copies():
+    mesh, cam, lights = _scene(8)
+    with pytest.raises(ValueError, match="read-only"):
+        cam.position += 1.0
+    with pytest.raises(ValueError, match="read-only"):
+        cam.rotation[0, 0] = 2.0
+    with pytest.raises(ValueError, match="read-only"):
+        mesh.vertices[0] = 0.0
+    position = np.array([0.0, 0.0, 4.0])
+    c = torchigd.Camera(8, 8, 10.0, 10.0, 4.0, 4.0, np.diag([1.0, -1.0, -1.0]), position)
+    position[0] = 100.0  # the caller's array: the camera kept its own copy
+    assert c.position[0] == 0.0
+    assert "forward=" in repr(c) and "down=" in repr(c)
+
+
+def test_moving_a_camera_between_forward_and_backward_is_impossible():
+    mesh, cam, lights = _scene(16)
+    t = torch.zeros(3, requires_grad=True)
+    img = torchigd.render(mesh, cam, {"translation": t}, lights=lights, spp=4)
+    with pytest.raises(ValueError):
+        cam.position[0] += 0.5
+    img.sum().backward()
+    t2 = torch.zeros(3, requires_grad=True)
+    torchigd.render(mesh, cam, {"translation": t2}, lights=lights, spp=4).sum().backward()
+    assert torch.equal(t.grad, t2.grad)
+
+
+# ---- 3. EXR and PNG ------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("shape", [(5, 7), (5, 7, 1), (5, 7, 3), (5, 7, 4)])
+def test_exr_round_trips_every_shape_bit_exact(tmp_path, shape):
+    a = np.random.default_rng(0).normal(size=shape).astype(np.float32)
+    io.write_exr(tmp_path / "a.exr", a)
+    b = io.read_exr(tmp_path / "a.exr")
+    assert tuple(b.shape) == shape and np.array_equal(b.numpy(), a)
+
+
+def test_exr_reads_separate_rgba_channels(tmp_path):
+    import OpenEXR
+
+    a = np.random.default_rng(1).random((4, 6, 4)).astype(np.float32)
+    channels = {c: np.ascontiguousarray(a[..., i]) for i, c in enumerate("RGBA")}
+    with OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}, channels) as f:
+        f.write(str(tmp_path / "rgba.exr"))
+    assert np.array_equal(io.read_exr(tmp_path / "rgba.exr").numpy(), a)
+
+
+def test_image_io_errors_name_the_argument(tmp_path):
+    io.write_png(tmp_path / "x.png", np.zeros((4, 4, 3)))
+    for bad in (tmp_path / "x.png", tmp_path, tmp_path / "missing.exr"):
+        with pytest.raises(ValueError, match="path"):
+            io.read_exr(bad)
+    with pytest.raises(ValueError, match="empty"):
+        io.write_exr(tmp_path / "e.exr", np.zeros((0, 4, 3)))
+    for v in (np.nan, np.inf):
+        with pytest.raises(ValueError, match="image.*NaN or Inf"):
+            io.write_png(tmp_path / "n.png", np.full((2, 2, 3), v))
+    for e in (-1.0, float("nan"), 0.0):
+        with pytest.raises(ValueError, match="exposure"):
+            io.write_png(tmp_path / "e.png", np.zeros((2, 2, 3)), exposure=e)
+    with pytest.raises(ValueError, match="values.*NaN"):
+        io.signed_colormap(np.array([[0.0, np.nan]]))
+
+
+# ---- 4. dtype rules ------------------------------------------------------------------------------------
+
+def test_the_image_dtype_is_the_promotion_of_every_param():
+    mesh, cam, lights = _scene(8)
+    f32, f64 = torch.zeros(3), torch.ones(3, dtype=F64)
+    for p in ({"translation": f32, "albedo": f64}, {"albedo": f64, "translation": f32}):
+        assert torchigd.render(mesh, cam, p, lights=lights, spp=1).dtype == torch.float64
+    assert torchigd.render(mesh, cam, {"translation": [0.0, 0.0, 0.0]}, lights=lights, spp=1).dtype == \
+        torch.get_default_dtype()
+    assert torchigd.render(mesh, cam, {"translation": torch.zeros(3, dtype=torch.int64)}, lights=lights,
+                           spp=1).dtype == torch.get_default_dtype()
+    half = torchigd.render(mesh, cam, {"translation": torch.zeros(3, dtype=torch.float16)}, lights=lights, spp=1)
+    assert half.dtype == torch.float16
+
+
+def test_a_half_gradient_that_would_overflow_raises():
+    mesh, cam, lights = _scene(8)
+    t = torch.zeros(3, dtype=torch.float16, requires_grad=True)
+    img = torchigd.render(mesh, cam, {"translation": t}, lights=lights, spp=1)
+    with pytest.raises(ValueError, match="float16"):
+        (img.float() * 3e4).sum().backward()  # grad_output fits float16, the pose gradient does not
+
+
+# ---- 5. explain and render decide the same way ---------------------------------------------------------------
+
+def test_explain_reports_what_render_computes(monkeypatch):
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "examples"))
+    import scenes
+
+    sc = scenes.bunny_wall(24)
+    assert torchigd.explain(sc.meshes, sc.cam, {"translation": torch.zeros(2, 3)}, lights=sc.lights).terms == \
+        ["interior"]  # nothing requires grad: nothing moves, as in render
+    import torchigd.terms as terms
+
+    seen = []
+    real = terms.choose_for_call
+    monkeypatch.setattr(terms, "choose_for_call", lambda call: seen.append(real(call)) or seen[-1])
+    for p in ({"translation": torch.zeros(2, 3, requires_grad=True)}, {"camera_rotation": torch.zeros(3, requires_grad=True)},
+              {"albedo": torch.ones(2, 3, requires_grad=True)}):
+        explained = torchigd.explain(sc.meshes, sc.cam, p, lights=sc.lights)
+        seen.clear()
+        torchigd.render(sc.meshes, sc.cam, p, lights=sc.lights, spp=2).sum().backward()
+        assert [c.names for c in seen] == [explained.terms] and seen[0].reasons == explained.reasons
+
+
+# ---- 6. one signature style, intersect as torch, seeds, names ----------------------------------------------
+
+def test_options_are_keyword_only_everywhere():
+    mesh, cam, lights = _scene(8)
+    for fn in (torchigd.render, torchigd.explain, torchigd.trace):
+        with pytest.raises(TypeError):
+            fn(mesh, cam, {}, lights)
+    with pytest.raises(TypeError, match="direction"):
+        torchigd.gradient_image(mesh, cam, {"translation": torch.zeros(3)}, "translation")
+    e = torchigd.explain(mesh, cam, {}, lights=lights, threads=1, spp=2, outputs=("rgb", "mask"))
+    assert e.outputs == ("rgb", "mask")
+
+
+def test_intersect_returns_exact_differentiable_torch_tensors():
+    q = torchigd.Mesh([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], [[0, 1, 2], [0, 2, 3]])
+    t = torch.tensor([0.0, 0.0, -0.6], dtype=F64, requires_grad=True)
+    hits = torchigd.intersect(q, [[0.1, 0.2, 4.0]], [[0.0, 0.0, -1.0]], {"translation": t})
+    assert all(isinstance(v, torch.Tensor) for v in hits.values())
+    assert float(hits["t"][0]) == pytest.approx(4.6, abs=1e-12)  # exact in float64, not 4.5999999
+    hits["t"].sum().backward()
+    assert torch.allclose(t.grad, torch.tensor([0.0, 0.0, -1.0], dtype=F64))
+    assert torch.allclose(hits["point"][0].detach(), torch.tensor([0.1, 0.2, -0.6], dtype=F64))
+    with pytest.raises(ValueError, match="camera_translation"):
+        torchigd.intersect(q, [[0, 0, 4.0]], [[0, 0, -1.0]], {"camera_translation": torch.zeros(3)})
+
+
+def test_seeds_cover_64_bits_and_refuse_more():
+    mesh, cam, lights = _scene(8)
+    top = torchigd.render(mesh, cam, {}, lights=lights, spp=1, seed=2**64 - 1)
+    assert not torch.equal(top, torchigd.render(mesh, cam, {}, lights=lights, spp=1, seed=0))
+    assert torch.equal(top, torchigd.render(mesh, cam, {}, lights=lights, spp=1, seed=2**64 - 1))
+    for bad in (2**64, -1, 1.5, True):
+        with pytest.raises(ValueError, match="seed"):
+            torchigd.render(mesh, cam, {}, lights=lights, spp=1, seed=bad)
+
+
+def test_value_errors_name_the_users_key():
+    mesh, cam, lights = _scene(8)
+    with pytest.raises(ValueError, match=r"params\['light_position'\]"):
+        torchigd.render(mesh, cam, {"light_position": torch.tensor([1e20, 0, 0])}, lights=lights, spp=1)
+    with pytest.raises(ValueError, match=r"params\['camera_rotation'\]"):
+        torchigd.render(mesh, cam, {"camera_rotation": torch.tensor([np.nan, 0, 0])}, lights=lights, spp=1)
+
+
+def test_shade_runs_on_all_threads_with_the_same_result():
+    mesh, cam, lights = _scene(24)
+    p = {"translation": torch.tensor([0.05, 0, 0], dtype=F64)}
+    one = torchigd.trace(mesh, cam, p, lights=lights, spp=8, threads=1)
+    two = torchigd.trace(mesh, cam, p, lights=lights, spp=8, threads=2)
+    moved = {"translation": torch.tensor([0.07, 0.01, 0], dtype=F64)}
+    assert torch.equal(torchigd.shade(one, moved), torchigd.shade(two, moved))
