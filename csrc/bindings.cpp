@@ -282,6 +282,8 @@ PYBIND11_MODULE(_tracer, m) {
                                "edges of the welded mesh with one or two faces")
         .def_property_readonly("num_welded_vertices", [](const MeshBVH& m) { return m.edges().point.size(); })
         .def_property_readonly("num_non_manifold_edges", [](const MeshBVH& m) { return m.edges().non_manifold; })
+        .def_property_readonly("num_open_edges", [](const MeshBVH& m) { return m.edges().open; },
+                               "edges with one face: the open boundary of the welded surface")
         .def_property_readonly("welded_ids", [](const MeshBVH& m) {
             const std::vector<uint32_t>& w = m.edges().weld;
             py::array_t<int64_t> a(static_cast<py::ssize_t>(w.size()));

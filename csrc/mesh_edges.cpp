@@ -195,6 +195,7 @@ MeshEdges build_mesh_edges(const std::vector<double>& vertices, const std::vecto
             out.face.push_back(tri_face[half[i].face]);
             out.opposite.push_back(half[i].opposite);
             if (j - i == 1) {
+                ++out.open;
                 out.face.push_back(MeshEdges::kNone);
                 out.opposite.push_back(half[i].opposite);
                 closed = false;

@@ -25,6 +25,7 @@ struct MeshEdges {
     std::vector<int64_t> face;       // 2 per edge; face[2e + 1] == kNone on an open boundary
     std::vector<uint32_t> opposite;  // 2 per edge (the second unused on an open boundary)
     int64_t non_manifold = 0;        // edges with three or more faces (skipped)
+    int64_t open = 0;                // edges with one face (an open boundary)
     bool convex = false;             // closed, connected, orientable and locally convex everywhere
     bool planar = false;             // every vertex in one plane
     double size = 0;                 // bounding-box diagonal (rest frame)

@@ -6,9 +6,10 @@ pixel filter, shading and area Jacobian are differentiated along that motion;
 boundary terms (occlusion silhouettes, intersection curves, shadow edges) are
 added where a scene needs them (``torchigd.explain`` says which).
 """
-from . import io
+from . import io, optim
 from .camera import Camera
 from .explain import Explanation, explain
+from .optim import jacobian
 from .query import intersect
 from .rendering import Samples, gradient_image, render, shade, trace
 from .rotations import axis_angle_to_matrix, matrix_to_axis_angle
@@ -16,5 +17,5 @@ from .scene import AmbientLight, DirectionalLight, Mesh, PointLight
 
 __all__ = ["Camera", "Mesh", "PointLight", "DirectionalLight", "AmbientLight", "Samples", "render", "trace", "shade",
            "gradient_image", "axis_angle_to_matrix", "matrix_to_axis_angle", "intersect", "io", "explain",
-           "Explanation"]
+           "Explanation", "jacobian", "optim"]
 __version__ = "0.2.0"
