@@ -317,7 +317,7 @@ def _backward_impl(call: _Call, grad: Tensor, token: int, release: bool = True):
     out = []
     for k in TENSORS:
         v = torch.from_numpy(grads[k])
-        if not bool(torch.isfinite(v).all()) or float(v.abs().max()) > limit:
+        if v.numel() and (not bool(torch.isfinite(v).all()) or float(v.abs().max()) > limit):
             raise ValueError(f"{SOURCE[k]}: its gradient (largest |value| {float(v.abs().max()):.3g}) overflows "
                              f"{call.config.out_dtype}; use float64 params or a smaller loss scale")
         out.append(v)
