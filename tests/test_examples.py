@@ -24,9 +24,31 @@ def test_pose_fit_in_front_of_a_wall_converges_with_auto_terms(tmp_path):
 
     res = pose_fit.main(["--wall", "--iters", "60", "--size", "64", "--spp", "8", "--quiet", "--out", str(tmp_path)])
     h = res["history"]
-    assert res["mode"] == "object (wall)"
+    assert res["mode"] == "bunny object (wall)"
     assert h[0, 1] > 0.1 and h[0, 2] > 10
     assert h[-1, 1] < 0.02 and h[-1, 2] < 2.0
+
+
+def test_spot_demo_converges_with_levenberg_marquardt(tmp_path):
+    """Issue 12's demo: the textured Spot under three lights, 30 degrees and 20% of its size off."""
+    import pose_fit
+
+    res = pose_fit.main(["--spot", "--solver", "lm", "--size", "64", "--spp", "8", "--target-spp", "64", "--quiet",
+                         "--out", str(tmp_path)])
+    h = res["history"]
+    assert h[0, 2] > 20 and len(h) <= 30
+    assert h[-1, 1] < 0.005 and h[-1, 2] < 0.5, h[-1]
+
+
+def test_silhouette_and_depth_fits_converge(tmp_path):
+    """Issue 13's examples: a mask-only fit from 30 degrees, and rgb + depth."""
+    import pose_fit
+
+    for flags in (["--mask"], ["--depth"]):
+        res = pose_fit.main(flags + ["--solver", "lm", "--iters", "20", "--size", "64", "--spp", "8", "--target-spp",
+                                     "64", "--quiet", "--out", str(tmp_path)])
+        h = res["history"]
+        assert h[-1, 1] < 0.005 and h[-1, 2] < 0.5, (flags, h[-1])
 
 
 def test_pose_fit_prints_final_line(tmp_path):

@@ -46,14 +46,25 @@ def _robust_loss(r: torch.Tensor, kind: str, scale: float) -> torch.Tensor:
 
 
 def _pool(r: torch.Tensor, level: int) -> torch.Tensor:
-    """The residual image (..., H, W, C) averaged over 2^level x 2^level blocks (a box filter)."""
+    """Level ``level`` of the residual image (..., H, W, C)'s pyramid: a Gaussian blur of
+    sigma 2^level pixels sampled every 2^level pixels. The blur lets a misplaced object's
+    residual reach its true place (the basin of convergence grows with it)."""
     if level == 0:
         return r
     k = 2 ** level
+    sigma = float(k)
+    half = int(3 * sigma)
+    x = torch.arange(-half, half + 1, dtype=r.dtype, device=r.device)
+    g = torch.exp(-0.5 * (x / sigma) ** 2)
+    g = g / g.sum()
     *lead, H, W, C = r.shape
-    H2, W2 = H // k, W // k
-    x = r[..., :H2 * k, :W2 * k, :].reshape(*lead, H2, k, W2, k, C)
-    return x.mean(dim=(-4, -2))
+    img = r.reshape(-1, H, W, C).permute(0, 3, 1, 2).reshape(-1, 1, H, W)
+    img = torch.nn.functional.pad(img, (half, half, half, half), mode="replicate")
+    img = torch.nn.functional.conv2d(img, g.reshape(1, 1, -1, 1))
+    img = torch.nn.functional.conv2d(img, g.reshape(1, 1, 1, -1))
+    img = img[..., k // 2::k, k // 2::k]
+    h2, w2 = img.shape[-2:]
+    return img.reshape(-1, C, h2, w2).permute(0, 2, 3, 1).reshape(*lead, h2, w2, C)
 
 
 class LevenbergMarquardt(torch.optim.Optimizer):
@@ -70,9 +81,10 @@ class LevenbergMarquardt(torch.optim.Optimizer):
         robust: "l2" (default), "huber" or "geman_mcclure", applied per residual element
             (iteratively reweighted), with ``robust_scale``.
         pyramid: number of coarse-to-fine levels: the residual, which must then be an image
-            (..., H, W, C), is averaged over 2^k x 2^k blocks at level k (filtering the rendered
-            residual, not re-rendering); the solver starts at the coarsest level and moves to a
-            finer one after ``steps_per_level`` steps, or sooner when a step fails.
+            (..., H, W, C), is blurred by a Gaussian of 2^k pixels and sampled every 2^k pixels
+            at level k (filtering the rendered residual, not re-rendering); the solver starts at
+            the coarsest level and moves to a finer one after ``steps_per_level`` steps, or
+            sooner when a step fails.
         max_tries: damped solves tried per step before giving up on a step (the params stay).
         distributed: all-reduce the normal equations and objectives over the
             ``torch.distributed`` process group (each rank's residual covers its share of the
@@ -86,7 +98,8 @@ class LevenbergMarquardt(torch.optim.Optimizer):
     """
 
     def __init__(self, params, damping: float = 1.0, robust: str = "l2", robust_scale: float = 0.1,
-                 pyramid: int = 1, steps_per_level: int = 4, max_tries: int = 10, distributed=None):
+                 pyramid: int = 1, steps_per_level: int = 4, max_tries: int = 10, distributed=None,
+                 min_damping: float = 0.0):
         params = list(params)
         if not params or not all(isinstance(p, torch.Tensor) for p in params):
             raise TypeError("params: expected a non-empty list of tensors")
@@ -109,6 +122,7 @@ class LevenbergMarquardt(torch.optim.Optimizer):
         self.max_tries = max_tries
         self._distributed = distributed
         self.lam = float(damping)
+        self.min_damping = float(min_damping)
         self.nu = 2.0
         self.level = pyramid - 1
         self._at_level = 0
@@ -184,7 +198,7 @@ class LevenbergMarquardt(torch.optim.Optimizer):
             if math.isfinite(float(F_new)) and rho > 0:
                 for p, val in zip(ps, unflat(x0 + delta)):
                     p.copy_(val)
-                self.lam *= max(1 / 3, 1 - (2 * rho - 1) ** 3)  # Nielsen's update
+                self.lam = max(self.min_damping, self.lam * max(1 / 3, 1 - (2 * rho - 1) ** 3))  # Nielsen's update
                 self.nu = 2.0
                 accepted, F = True, F_new
                 break
