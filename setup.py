@@ -16,7 +16,11 @@ if not os.path.exists(os.path.join(EMBREE_INCLUDE, "embree3", "rtcore.h")):
         "apt-get install -y libembree-dev (or run scripts/setup.sh)" % EMBREE_INCLUDE
     )
 
-extra = ["-O3", "-fno-math-errno", "-Wall", "-Wextra"]
+# Built where it runs (pip install -e . / scripts/setup.sh), so the machine's own vector units (FMA,
+# AVX2) are used: the per-hit shading and the filter taps are arithmetic-bound. TORCHIGD_MARCH
+# overrides (e.g. "x86-64" for a portable build).
+march = os.environ.get("TORCHIGD_MARCH", "native")
+extra = ["-O3", "-fno-math-errno", f"-march={march}", "-Wall", "-Wextra"]
 sanitize = os.environ.get("TORCHIGD_SANITIZE")  # e.g. "address,undefined" for the sanitizer build
 link_extra = []
 if sanitize:

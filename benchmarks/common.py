@@ -34,16 +34,31 @@ def scaled_bunny_scene(size=256):
     return mesh, cam, [light], desc
 
 
-def bare_embree(mesh, cam, lights, spp):
-    """A callable tracing exactly the primary and shadow rays of a render of
-    `mesh` (same samples, same packets), with nothing else: the Embree limit."""
-    from torchigd import _tracer
+def our_rays_only(meshes, cam, lights, spp):
+    """A callable tracing exactly the primary and shadow rays of a render (same samples, same
+    packets, torchigd's own instance scene and band) with nothing else: what our layout costs."""
+    from torchigd import _op
     from torchigd.params import resolve
-    from torchigd.rendering import _paramset, _settings
+    from torchigd.rendering import _cameras, _config
+    from torchigd.scene import as_light_list, as_mesh_list
 
-    settings = _settings([mesh], cam, spp, 0, "gaussian", 0.0, None)
-    p = _paramset(resolve({}, [mesh], lights, cam).tensors())
-    return lambda: _tracer.trace_rays_only([mesh.bvh], settings, p)
+    meshes, lights = as_mesh_list(meshes), as_light_list(lights)
+    cams, _ = _cameras(cam)
+    r = resolve({}, meshes, lights, cams)
+    config = _config(meshes, lights, cams, ("rgb",), spp, "gaussian", None, "interior", 0.0, r.dtype, ())
+    call = _op._Call(config, 0, r.tensors, r.textures, r.vertex_colors)
+    settings, arrays, looks = call.settings(False), call.arrays(), call.looks()
+    return lambda: _op._tracer().trace_rays_only(call.bvhs(), settings, arrays, looks)
+
+
+def bare_embree(mesh, cam, lights, spp):
+    """The independent baseline (benchmarks/probe): a flat Embree scene of the mesh, the same
+    number of primary rays (spp per pixel) and one shadow ray per lit hit; no torchigd code."""
+    from probe import BareEmbree
+
+    probe = BareEmbree(mesh.vertices, mesh.faces)
+    light = lights[0].position
+    return lambda: probe.run(cam, light, spp)
 
 
 def fd_steps(cam, distance):
@@ -105,4 +120,4 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-__all__ = ["fd_steps", "fd_translation_gradient", "bare_embree", "scaled_bunny_scene", "bunny_scene", "best_time", "interleaved_times", "markdown_table", "peak_rss_mb", "np"]
+__all__ = ["fd_steps", "fd_translation_gradient", "bare_embree", "our_rays_only", "scaled_bunny_scene", "bunny_scene", "best_time", "interleaved_times", "markdown_table", "peak_rss_mb", "np"]

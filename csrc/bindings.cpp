@@ -295,6 +295,8 @@ PYBIND11_MODULE(_tracer, m) {
         .def_property_readonly("is_planar", [](const MeshBVH& m) { return m.edges().planar; },
                                "all vertices in one plane: cannot occlude or shadow itself");
     m.def("live_bvh_count", &MeshBVH::live_count, "mesh BVHs alive in the process");
+    m.attr("HIT_RECORD_BYTES") = sizeof(HitRecord);
+    m.attr("HIT_BLOCK") = kHitBlock;
     m.def("device_alive", &Device::alive, "whether the shared Embree device exists");
 
     py::class_<Look>(m, "Look")
@@ -526,6 +528,11 @@ PYBIND11_MODULE(_tracer, m) {
         for (py::ssize_t i = 0; i < s.size(); ++i) f.eval(s.data()[i], w.mutable_data()[i], dw.mutable_data()[i]);
         return py::make_tuple(w, dw, f.radius);
     });
+    m.def("fast_exp", [](DArray x) {
+        py::array_t<double> out(x.size());
+        for (py::ssize_t i = 0; i < x.size(); ++i) out.mutable_data()[i] = fast_exp(x.data()[i]);
+        return out;
+    }, "the splat's exp (tests compare it with numpy's)");
     m.def("light_term", [](int kind, DArray x, DArray n, DArray vec, double rmin) {
         if (kind < 0 || kind > 2) throw std::invalid_argument("kind: 0 point, 1 directional, 2 ambient");
         const LightTerm t = light_term(static_cast<LightKind>(kind), ParamSet::load_vec(data_of(x, 3, "x")),

@@ -29,7 +29,9 @@ struct Projection {
 // `grazing_cos`: |cos| between view ray and surface below which J_A is
 // clamped; its log-derivative grows like 1/cos at grazing angles (the bias
 // is measured in tests/test_extremes.py and documented in the README).
-inline Projection project(const Intrinsics& k, const Vec3& xc, const Vec3& nc, double grazing_cos) {
+// With `derivatives` false only (valid, u, v) are set: what the image alone needs.
+inline Projection project(const Intrinsics& k, const Vec3& xc, const Vec3& nc, double grazing_cos,
+                          bool derivatives = true) {
     Projection p;
     const double z = xc.z;
     if (!(z > 0)) return p;
@@ -37,6 +39,7 @@ inline Projection project(const Intrinsics& k, const Vec3& xc, const Vec3& nc, d
     const double iz = 1.0 / z;
     p.u = k.fx * xc.x * iz + k.cx;
     p.v = k.fy * xc.y * iz + k.cy;
+    if (!derivatives) return p;
     p.du[0] = k.fx * iz; p.du[1] = 0; p.du[2] = -k.fx * xc.x * iz * iz;
     p.dv[0] = 0; p.dv[1] = k.fy * iz; p.dv[2] = -k.fy * xc.y * iz * iz;
 

@@ -2,10 +2,46 @@
 // so that the 2D integral is 1 (METHOD.md section 1).
 #pragma once
 #include <cmath>
+#include <cstdint>
+#include <cstring>
 #include <stdexcept>
 #include <string>
 
 namespace tigd {
+
+// floor(x) for |x| < 2^31 in integer arithmetic (std::floor is a libm call on baseline x86-64).
+inline int floor_int(double x) {
+    const int i = static_cast<int>(x);
+    return i - (x < static_cast<double>(i));
+}
+
+// exp(x) for x in [-700, 700], within a few ulp of std::exp and several times
+// faster (no errno, no special cases): x = n ln2 + r with |r| <= ln2 / 2
+// (Cody-Waite, ln2 in two parts), exp(r) by its Taylor series to degree 11
+// (truncation below 2e-16), times 2^n built in the exponent bits. The splat's
+// Gaussian taps call it four times per sample.
+inline double fast_exp(double x) {
+    const double t = x * 1.4426950408889634;
+    // round to nearest in integer arithmetic: std::nearbyint is a libm call on baseline x86-64
+    const double n = static_cast<double>(static_cast<int64_t>(t + (t >= 0 ? 0.5 : -0.5)));
+    const double r = (x - n * 0.693147180369123816490) - n * 1.90821492927058770002e-10;
+    double p = 1.0 / 39916800.0;
+    p = p * r + 1.0 / 3628800.0;
+    p = p * r + 1.0 / 362880.0;
+    p = p * r + 1.0 / 40320.0;
+    p = p * r + 1.0 / 5040.0;
+    p = p * r + 1.0 / 720.0;
+    p = p * r + 1.0 / 120.0;
+    p = p * r + 1.0 / 24.0;
+    p = p * r + 1.0 / 6.0;
+    p = p * r + 0.5;
+    p = p * r + 1.0;
+    p = p * r + 1.0;
+    const int64_t bits = (static_cast<int64_t>(n) + 1023) << 52;
+    double scale;
+    std::memcpy(&scale, &bits, sizeof(scale));
+    return p * scale;
+}
 
 enum class FilterKind { Box = 0, Tent = 1, Gaussian = 2 };
 
@@ -15,6 +51,7 @@ struct Filter {
     double sigma = 0.5;
     double tail = 0.0;   // gaussian value at the radius, subtracted so w is continuous
     double norm = 1.0;   // 1 / integral of the 1D profile
+    double step = 0.0;   // gaussian: exp(-1 / sigma^2), the ratio of consecutive taps' ratios
 
     static Filter make(int kind_id) {
         Filter f;
@@ -26,6 +63,7 @@ struct Filter {
                 f.radius = 2.0;
                 f.sigma = 0.5;
                 f.tail = std::exp(-f.radius * f.radius / (2 * f.sigma * f.sigma));
+                f.step = std::exp(-1.0 / (f.sigma * f.sigma));
                 const double integral = f.sigma * std::sqrt(2 * M_PI) * std::erf(f.radius / (f.sigma * std::sqrt(2.0))) -
                                         2 * f.radius * f.tail;
                 f.norm = 1.0 / integral;
@@ -47,7 +85,7 @@ struct Filter {
             case FilterKind::Box: w = norm; dw = 0; return;
             case FilterKind::Tent: w = norm * (1 - a); dw = s > 0 ? -norm : norm; return;
             default: {
-                const double e = std::exp(-s * s / (2 * sigma * sigma));
+                const double e = fast_exp(-s * s / (2 * sigma * sigma));
                 w = norm * (e - tail);
                 dw = -norm * e * s / (sigma * sigma);
                 return;
@@ -69,13 +107,13 @@ struct FilterTaps {
         count = 0;
         first = 0;
         if (!(std::fabs(u) < 1e9)) return;  // far outside any image (a point near the camera plane): no taps
-        first = static_cast<int>(std::floor(u - 0.5 - f.radius)) + 1;
+        first = floor_int(u - 0.5 - f.radius) + 1;
         if (f.kind == FilterKind::Gaussian) {
             // consecutive taps differ by 1 px: exp(-a (s+1)^2) = exp(-a s^2) exp(-a (2 s + 1)),
             // so two exp() per axis instead of one per tap (this loop is the hot path of splatting)
-            const double a = 1.0 / (2 * f.sigma * f.sigma), step = std::exp(-2 * a);
+            const double a = 1.0 / (2 * f.sigma * f.sigma), step = f.step;
             double s = first + 0.5 - u;
-            double e = std::exp(-a * s * s), c = std::exp(-a * (2 * s + 1));
+            double e = fast_exp(-a * s * s), c = fast_exp(-a * (2 * s + 1));
             for (; s < f.radius && count < kMax; s += 1.0, ++count) {
                 w[count] = s > -f.radius ? f.norm * (e - f.tail) : 0.0;
                 dw[count] = s > -f.radius ? f.norm * e * s * (2 * a) : 0.0;  // d/du of w(s), s = p + 0.5 - u

@@ -169,17 +169,18 @@ void Integrator::trace_packet(const Task& t, const int* valid, const double* us,
         hit[i] = -1;
     }
 
-    Vec3 ns_w[16], start[16];
-    for (int i = 0; i < 16; ++i) {
-        if (!hit[i]) continue;
-        if (smooth) {
+    // smooth meshes shade with their interpolated normal, and start shadow rays at the terminator point
+    Vec3 *ns_buf = scratch.ns, *start_buf = scratch.start;
+    const Vec3 *ns_w = nw, *start = xw;
+    if (smooth) {
+        for (int i = 0; i < 16; ++i) {
+            if (!hit[i]) continue;
             const int m = rec[i].mesh;
             shading_frame(*meshes_[m], look_.of(m), rec[i], p.mesh_R(m), ParamSet::load_vec(&s_.pivots[3 * m]),
-                          p.mesh_t(m), xw[i], nw[i], ns_w[i], start[i]);
-        } else {
-            ns_w[i] = nw[i];
-            start[i] = xw[i];
+                          p.mesh_t(m), xw[i], nw[i], ns_buf[i], start_buf[i]);
         }
+        ns_w = ns_buf;
+        start = start_buf;
     }
     for (int l = 0; l < p.num_lights; ++l) {
         RTCRay16 sr;
@@ -202,8 +203,13 @@ void Integrator::trace_packet(const Task& t, const int* valid, const double* us,
         for (int i = 0; i < 16; ++i)
             if (svalid[i] && sr.tfar[i] >= 0) rec[i].visible |= (uint64_t{1} << l);
     }
-    for (int i = 0; i < 16; ++i)
-        if (hit[i]) consume(rec[i], i, us[i], vs[i]);
+    Vec3 traced[2];
+    for (int i = 0; i < 16; ++i) {
+        if (!hit[i]) continue;
+        traced[0] = xw[i];
+        traced[1] = nw[i];
+        consume(rec[i], us[i], vs[i], traced);
+    }
 }
 
 template <bool kStoreDensity, class Consume, class Miss>
@@ -223,13 +229,40 @@ void Integrator::for_each_packet(int band, PacketFn&& fn) const {
     const uint64_t ext_w = static_cast<uint64_t>(x1 - x0);
     alignas(64) int valid[16];
     double us[16], vs[16];
+    auto key = [&](int px, int py) { return static_cast<uint64_t>(py + b) * ext_w + static_cast<uint64_t>(px + b); };
+    if (s_.spp >= 16) {
+        // a pixel's own samples together, 16 to a packet: the most coherent rays (small images
+        // especially, where a 4x4 block of pixels spans a wide cone)
+        int lanes = 0;
+        for (int py = y0; py < y1; ++py)
+            for (int px = x0; px < x1; ++px) {
+                const PixelShift shift = pixel_shift(s_.seed, key(px, py));
+                for (int s = 0; s < s_.spp; ++s) {
+                    double ox, oy;
+                    pixel_sample(shift, static_cast<uint32_t>(s), ox, oy);
+                    us[lanes] = px + ox;
+                    vs[lanes] = py + oy;
+                    valid[lanes] = -1;
+                    if (++lanes == 16) {
+                        fn(valid, us, vs);
+                        lanes = 0;
+                    }
+                }
+            }
+        if (lanes) {
+            for (int i = lanes; i < 16; ++i) valid[i] = 0;
+            fn(valid, us, vs);
+        }
+        return;
+    }
+    // fewer samples than a packet: 4x4 pixels, one sample of each, spp times
     PixelShift shifts[16];
     for (int by = y0; by < y1; by += kPacket) {
         for (int bx = x0; bx < x1; bx += kPacket) {
             for (int i = 0; i < 16; ++i) {
                 const int px = bx + i % kPacket, py = by + i / kPacket;
                 valid[i] = (px < x1 && py < y1) ? -1 : 0;
-                shifts[i] = pixel_shift(s_.seed, static_cast<uint64_t>(py + b) * ext_w + static_cast<uint64_t>(px + b));
+                shifts[i] = pixel_shift(s_.seed, key(px, py));
             }
             for (int s = 0; s < s_.spp; ++s) {
                 for (int i = 0; i < 16; ++i) {
@@ -249,7 +282,7 @@ void Integrator::task_hits(int k, const SampleCache* cache, Consume&& consume) c
     if (cache && cache->has(k)) {
         cache->band(k).for_each(consume);
     } else {
-        trace_band<false>(task(k), [&](const HitRecord& r, int, double, double) { consume(r); },
+        trace_band<false>(task(k), [&](const HitRecord& r, double, double, const Vec3*) { consume(r); },
                           [](int, double, double) {});
     }
 }
@@ -292,7 +325,7 @@ void Integrator::image(const Poll& poll, SampleCache* keep, ImageOut out) const 
             bool keeping = keep != nullptr;
             trace_band<false>(
                 t,
-                [&](const HitRecord& r, int, double u, double v) {
+                [&](const HitRecord& r, double u, double v, const Vec3* traced) {
                     if (keeping && hits.needs_block()) {
                         if (HitRecord* block = keep->take_block()) {
                             hits.add_block(block);
@@ -303,7 +336,7 @@ void Integrator::image(const Poll& poll, SampleCache* keep, ImageOut out) const 
                     }
                     if (keeping) hits.push_back(r);
                     if (out.ids) note_id(t, u, v, r.mesh, static_cast<int32_t>(r.face));
-                    splat_primal(evaluate_sample(r, c, true), c, w, strip);
+                    splat_primal(evaluate_sample(r, c, true, false, traced), c, w, strip);
                 },
                 [&](int, double u, double v) {
                     if (out.ids) note_id(t, u, v, -1, -1);
@@ -438,7 +471,7 @@ std::vector<std::vector<HitRecord>> Integrator::records(const Poll& poll,
     parallel_for(
         n, s_.threads,
         [&](int k) {
-            trace_band<true>(task(k), [&](const HitRecord& r, int, double, double) { per_task[k].push_back(r); },
+            trace_band<true>(task(k), [&](const HitRecord& r, double, double, const Vec3*) { per_task[k].push_back(r); },
                              [](int, double, double) {});
         },
         poll);

@@ -36,6 +36,7 @@ struct AppearanceGrad {
 struct PacketScratch {
     HitRecord rec[16];
     Vec3 xw[16], nw[16];
+    Vec3 ns[16], start[16];  // smooth meshes: shading normal and shadow-ray start
     int hit[16];
 };
 

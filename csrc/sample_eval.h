@@ -9,6 +9,7 @@
 // camera.h / shading.h / appearance.h; the integrator only decides where
 // samples come from.
 #pragma once
+#include <algorithm>
 #include <cmath>
 #include <memory>
 #include <vector>
@@ -54,26 +55,35 @@ struct SampleEval {
     double base[3] = {1, 1, 1};  // texture, vertex or face colour (1 without)
     double S[3] = {0, 0, 0};     // sum over the visible lights of I_l g_l: radiance = albedo * base * S
     double uv[2] = {0, 0};
-    double value[Channels::kMax] = {};
+    double value[Channels::kMax];  // the render's channels, filled by evaluate_sample (not zeroed: hot path)
 };
 
 inline double albedo_of(const SampleContext& c, int m, int ch) { return c.p.albedo[3 * m + ch]; }
 
 // `at_trace_pose`: p is the pose the sample was traced at (render), so
-// J_A / J_A0 = 1 without computing either.
-inline SampleEval evaluate_sample(const HitRecord& r, const SampleContext& c, bool at_trace_pose) {
+// J_A / J_A0 = 1 without computing either. `derivatives` false: the image
+// alone will be made (no projection Jacobian, no area-term derivatives).
+// `traced`: the world point and normal tracing just computed (at the trace
+// pose), so that they are not computed again.
+inline SampleEval evaluate_sample(const HitRecord& r, const SampleContext& c, bool at_trace_pose,
+                                  bool derivatives = true, const Vec3* traced = nullptr) {
     SampleEval e;
     const Settings& s = c.s;
     const int m = r.mesh;
     const MeshLook& look = c.look.of(m);
     const Vec3 pivot = ParamSet::load_vec(&s.pivots[3 * m]);
-    const Mat3 R = c.p.mesh_R(m);
     e.y = r.x_rest - pivot;
-    e.xw = mul(R, e.y) + pivot + c.p.mesh_t(m);
-    e.nw = mul(R, r.n_rest);
+    if (traced) {
+        e.xw = traced[0];
+        e.nw = traced[1];
+    } else {
+        const Mat3 R = c.p.mesh_R(m);
+        e.xw = mul(R, e.y) + pivot + c.p.mesh_t(m);
+        e.nw = mul(R, r.n_rest);
+    }
     e.xc = mul_t(c.Rc, e.xw - c.tc);
     e.nc = mul_t(c.Rc, e.nw);
-    e.proj = project(c.intr, e.xc, e.nc, s.grazing_cos);
+    e.proj = project(c.intr, e.xc, e.nc, s.grazing_cos, derivatives || !at_trace_pose);
     if (!e.proj.valid) return e;
     e.jr = at_trace_pose ? 1.0 : std::exp(log_area_jacobian(c.intr, e.xc, e.nc, e.proj, s.grazing_cos) - r.logJ0);
     if (!std::isfinite(e.jr)) return e;
@@ -89,7 +99,7 @@ inline SampleEval evaluate_sample(const HitRecord& r, const SampleContext& c, bo
             e.ns_rest = dot(ns, r.n_rest) < 0 ? -ns : ns;  // two-sided, like the geometric normal
         }
     }
-    e.ns_w = look.smooth() ? mul(R, e.ns_rest) : e.nw;
+    e.ns_w = look.smooth() ? mul(c.p.mesh_R(m), e.ns_rest) : e.nw;
     if (look.corner_uv) corner_lerp(look.corner_uv, 2, r.face, r.b1, r.b2, e.uv);
     if (look.textured()) {
         const TexelTaps t = texel_taps(look, e.uv[0], e.uv[1]);
@@ -109,7 +119,7 @@ inline SampleEval evaluate_sample(const HitRecord& r, const SampleContext& c, bo
     if (chn.rgb >= 0) {
         for (int l = 0; l < c.p.num_lights; ++l) {
             if (!((r.visible >> l) & 1u)) continue;
-            const double g = light_term(s.light_kind[l], e.xw, e.ns_w, c.p.light_v(l), s.light_rmin(m)).g;
+            const double g = light_value(s.light_kind[l], e.xw, e.ns_w, c.p.light_v(l), s.light_rmin(m));
             for (int ch = 0; ch < 3; ++ch) e.S[ch] += c.p.light_I[3 * l + ch] * g;
         }
         for (int ch = 0; ch < 3; ++ch) e.value[chn.rgb + ch] = albedo_of(c, m, ch) * e.base[ch] * e.S[ch];
@@ -140,26 +150,44 @@ struct ImageView {
 };
 
 // Calls f(row, col, w, dw/du, dw/dv) for every pixel of the footprint with
-// row in [row0, row1) and col in [0, width).
+// row in [row0, row1) and col in [0, width) (the tap ranges are clipped once).
 template <class F>
 inline void for_each_tap(const Footprint& fp, int row0, int row1, int width, F&& f) {
-    for (int iy = 0; iy < fp.y.count; ++iy) {
+    const int iy0 = std::max(0, row0 - fp.y.first), iy1 = std::min(fp.y.count, row1 - fp.y.first);
+    const int ix0 = std::max(0, -fp.x.first), ix1 = std::min(fp.x.count, width - fp.x.first);
+    for (int iy = iy0; iy < iy1; ++iy) {
         const int row = fp.y.first + iy;
-        if (row < row0 || row >= row1) continue;
-        for (int ix = 0; ix < fp.x.count; ++ix) {
-            const int col = fp.x.first + ix;
-            if (col < 0 || col >= width) continue;
-            f(row, col, fp.y.w[iy] * fp.x.w[ix], fp.y.w[iy] * fp.x.dw[ix], fp.y.dw[iy] * fp.x.w[ix]);
-        }
+        const double wy = fp.y.w[iy], dwy = fp.y.dw[iy];
+        for (int ix = ix0; ix < ix1; ++ix) f(row, fp.x.first + ix, wy * fp.x.w[ix], wy * fp.x.dw[ix], dwy * fp.x.w[ix]);
     }
 }
 
 // Adds W_j * value[c] to every pixel j of `img` the filter reaches (img.stride values).
 inline void splat_values(const Footprint& fp, const double* value, const ImageView& img) {
-    for_each_tap(fp, img.row0, img.row1, img.width, [&](int row, int col, double w, double, double) {
-        double* px = img.pixel(row, col);
-        for (int c = 0; c < img.stride; ++c) px[c] += w * value[c];
-    });
+    const int iy0 = std::max(0, img.row0 - fp.y.first), iy1 = std::min(fp.y.count, img.row1 - fp.y.first);
+    const int ix0 = std::max(0, -fp.x.first), ix1 = std::min(fp.x.count, img.width - fp.x.first);
+    if (iy0 >= iy1 || ix0 >= ix1) return;
+    const int C = img.stride;
+    for (int iy = iy0; iy < iy1; ++iy) {
+        double* row = img.pixel(fp.y.first + iy, fp.x.first);
+        const double wy = fp.y.w[iy];
+        if (C == 3) {  // rgb alone, the common case: unrolled
+            const double v0 = wy * value[0], v1 = wy * value[1], v2 = wy * value[2];
+            for (int ix = ix0; ix < ix1; ++ix) {
+                double* px = row + 3 * ix;
+                const double wx = fp.x.w[ix];
+                px[0] += wx * v0;
+                px[1] += wx * v1;
+                px[2] += wx * v2;
+            }
+        } else {
+            for (int ix = ix0; ix < ix1; ++ix) {
+                double* px = row + C * ix;
+                const double w = wy * fp.x.w[ix];
+                for (int c = 0; c < C; ++c) px[c] += w * value[c];
+            }
+        }
+    }
 }
 
 // G_c = sum_j grad[j, c] W_j and, when wanted, its derivatives along u and v.
@@ -168,6 +196,31 @@ struct Gathered {
 };
 inline Gathered gather(const Footprint& fp, const double* grad_image, int width, int height, int C, bool slopes) {
     Gathered out;
+    const int iy0 = std::max(0, -fp.y.first), iy1 = std::min(fp.y.count, height - fp.y.first);
+    const int ix0 = std::max(0, -fp.x.first), ix1 = std::min(fp.x.count, width - fp.x.first);
+    if (C == 3) {  // rgb alone: the sums stay in registers
+        double g0 = 0, g1 = 0, g2 = 0, u0 = 0, u1 = 0, u2 = 0, v0 = 0, v1 = 0, v2 = 0;
+        for (int iy = iy0; iy < iy1; ++iy) {
+            const double* row = grad_image + 3 * (static_cast<size_t>(fp.y.first + iy) * width + fp.x.first);
+            const double wy = fp.y.w[iy], dwy = fp.y.dw[iy];
+            double r0 = 0, r1 = 0, r2 = 0, q0 = 0, q1 = 0, q2 = 0;  // sum_x g w_x, sum_x g dw_x
+            for (int ix = ix0; ix < ix1; ++ix) {
+                const double* g = row + 3 * ix;
+                const double wx = fp.x.w[ix], dwx = fp.x.dw[ix];
+                r0 += g[0] * wx; r1 += g[1] * wx; r2 += g[2] * wx;
+                q0 += g[0] * dwx; q1 += g[1] * dwx; q2 += g[2] * dwx;
+            }
+            g0 += wy * r0; g1 += wy * r1; g2 += wy * r2;
+            u0 += wy * q0; u1 += wy * q1; u2 += wy * q2;
+            v0 += dwy * r0; v1 += dwy * r1; v2 += dwy * r2;
+        }
+        out.G[0] = g0; out.G[1] = g1; out.G[2] = g2;
+        if (slopes) {
+            out.Gu[0] = u0; out.Gu[1] = u1; out.Gu[2] = u2;
+            out.Gv[0] = v0; out.Gv[1] = v1; out.Gv[2] = v2;
+        }
+        return out;
+    }
     for_each_tap(fp, 0, height, width, [&](int row, int col, double w, double wu, double wv) {
         const double* g = grad_image + static_cast<size_t>(C) * (static_cast<size_t>(row) * width + col);
         for (int c = 0; c < C; ++c) {
@@ -181,7 +234,8 @@ inline Gathered gather(const Footprint& fp, const double* grad_image, int width,
 inline void splat_primal(const SampleEval& e, const SampleContext& c, double weight, const ImageView& img) {
     if (!e.valid) return;
     double value[Channels::kMax];
-    for (int ch = 0; ch < img.stride; ++ch) value[ch] = weight * e.jr * (e.value[ch] - c.background(ch));
+    const double k = weight * e.jr;
+    for (int ch = 0; ch < img.stride; ++ch) value[ch] = k * (e.value[ch] - c.background(ch));
     splat_values(Footprint(c.s.filter, e.proj.u, e.proj.v), value, img);
 }
 

@@ -58,6 +58,22 @@ inline LightTerm directional_light_term(const Vec3& n, const Vec3& direction) {
     return t;
 }
 
+// The geometry term alone (the image does not need its derivatives).
+inline double light_value(LightKind kind, const Vec3& x, const Vec3& n, const Vec3& vec, double rmin) {
+    if (kind == LightKind::Ambient) return 1.0;
+    if (kind == LightKind::Directional) {
+        const double len = length(vec);
+        const double c = len > 0 ? -dot(n, vec) / len : 0.0;
+        return c > 0 ? kInvPi * c : 0.0;
+    }
+    const Vec3 d = vec - x;
+    const double nd = dot(n, d);
+    if (!(nd > 0)) return 0.0;
+    const double r2 = dot(d, d);
+    const double r = r2 > rmin * rmin ? std::sqrt(r2) : rmin;
+    return kInvPi * nd / (r * r * r);
+}
+
 inline LightTerm light_term(LightKind kind, const Vec3& x, const Vec3& n, const Vec3& vec, double rmin) {
     switch (kind) {
         case LightKind::Point: return point_light_term(x, n, vec, rmin);

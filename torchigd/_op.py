@@ -25,6 +25,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 from torch import Tensor
+import torch.autograd.forward_ad as _forward_ad
 
 from . import _checks
 
@@ -105,7 +106,8 @@ def _decode(mesh_ids, light_kinds, ints, floats, strings, mesh_grad) -> Config:
 
 _lock = threading.Lock()
 _tokens = itertools.count(1)
-_caches: "OrderedDict[int, object]" = OrderedDict()  # token -> SampleCache, oldest first
+_caches: "OrderedDict[int, tuple]" = OrderedDict()  # token -> (SampleCache, its bytes), oldest first
+_cached = [0]  # their bytes, all together
 _records: "weakref.WeakValueDictionary[int, object]" = weakref.WeakValueDictionary()
 _record_ids = itertools.count(1)
 
@@ -118,33 +120,41 @@ def register_records(samples) -> int:
         return rid
 
 
+# At most this many forwards keep hits at a time (the oldest are dropped first), whatever their size.
+MAX_PENDING = 64
+
+
 def _keep(cache) -> int:
     """Registers a forward's kept hits; drops the oldest beyond SAMPLE_CACHE_MB in total."""
     with _lock:
         token = next(_tokens)
-        _caches[token] = cache
+        size = cache.bytes
+        _caches[token] = (cache, size)
+        _cached[0] += size
         budget = SAMPLE_CACHE_MB * 2**20
-        total = sum(c.bytes for c in _caches.values())
-        while total > budget and len(_caches) > 1:
-            _, old = _caches.popitem(last=False)
-            total -= old.bytes
+        while (_cached[0] > budget or len(_caches) > MAX_PENDING) and len(_caches) > 1:
+            _, (_, old) = _caches.popitem(last=False)
+            _cached[0] -= old
         return token
 
 
 def _cache(token: int):
     with _lock:
-        return _caches.get(int(token))
+        entry = _caches.get(int(token))
+        return entry[0] if entry else None
 
 
 def _release(token: int) -> None:
     with _lock:
-        _caches.pop(int(token), None)
+        entry = _caches.pop(int(token), None)
+        if entry:
+            _cached[0] -= entry[1]
 
 
 def cached_bytes() -> int:
     """Bytes of hits kept by forwards awaiting their backward (all renders)."""
     with _lock:
-        return sum(c.bytes for c in _caches.values())
+        return _cached[0]
 
 
 def _tracer():
@@ -175,18 +185,19 @@ class _Call:
                         for x in vcolors]
         self.needs = needs  # per input (TENSORS, textures, vcolors): whether its gradient is wanted
         self.moving = moving  # resolved keys differentiated (the boundary terms' decision)
+        self._arrays = {k: v.numpy() for k, v in self.values.items()}
         self._check()
 
     def _check(self):
         """Values are checked here, once, where they are concrete (also under torch.compile and vmap)."""
-        for k, v in self.values.items():
-            if not bool(torch.isfinite(v).all()):
+        for k, v in self._arrays.items():
+            if not np.isfinite(v).all():
                 raise ValueError(f"{SOURCE[k]}: contains NaN or Inf")
-            if k in _BOUNDS:
+            if k in _BOUNDS and v.size and np.abs(v).max() > _BOUNDS[k]:
                 _checks.bounded(v, SOURCE[k], _BOUNDS[k])
-            if k in _NON_NEGATIVE and bool((v < 0).any()):
+            if k in _NON_NEGATIVE and (v < 0).any():
                 raise ValueError(f"{SOURCE[k]}: must be non-negative")
-        if bool((self.values["intr"][..., :2] <= 0).any()):
+        if (self._arrays["intr"][..., :2] <= 0).any():
             raise ValueError("params['camera_focal']: focal lengths must be positive")
         for name, arrays in (("params['texture']", self.textures), ("params['vertex_colors']", self.vcolors)):
             for m, a in enumerate(arrays):
@@ -204,10 +215,11 @@ class _Call:
         one = object.__new__(_Call)
         one.__dict__.update(self.__dict__)
         one.values = {k: v[b:b + 1] for k, v in self.values.items()}
+        one._arrays = {k: v.numpy() for k, v in one.values.items()}
         return one
 
     def arrays(self) -> dict:
-        return {k: v.numpy() for k, v in self.values.items()}
+        return self._arrays
 
     def looks(self, grads=False) -> list:
         T = _tracer()
@@ -272,6 +284,17 @@ def _image_shape(config: Config, B: int, V: int) -> tuple:
     return (B, V, config.height, config.width, config.channels)
 
 
+def _cache_budget(c: Config, B: int, V: int) -> int:
+    """Bytes a forward may keep for its backward: what its hits can fill (whole blocks per task of 8
+    rows), at most SAMPLE_CACHE_MB; small renders then allocate little."""
+    T = _tracer()
+    band = 2 if c.filter == FILTERS["gaussian"] else 1
+    rows, cols = c.height + 2 * band, c.width + 2 * band
+    per_task = 8 * cols * c.spp
+    blocks = B * V * -(-rows // 8) * -(-per_task // T.HIT_BLOCK)
+    return int(min(SAMPLE_CACHE_MB * 2**20, blocks * T.HIT_BLOCK * T.HIT_RECORD_BYTES))
+
+
 def _forward_impl(call: _Call, keep: bool):
     c = call.config
     dtype = out_dtype(c)
@@ -283,7 +306,7 @@ def _forward_impl(call: _Call, keep: bool):
                            for b in range(call.batch)])
         ids, cache = None, None
     else:
-        budget = int(SAMPLE_CACHE_MB * 2**20) if keep else 0
+        budget = _cache_budget(c, call.batch, call.values["cam_R"].shape[1]) if keep else 0
         img, ids, cache = _tracer().render_image(call.bvhs(), call.settings(False), call.arrays(), call.looks(),
                                                  budget, float32)
         img = torch.from_numpy(img)
@@ -533,6 +556,8 @@ class Estimator(torch.autograd.Function):
     @staticmethod
     def forward(config, seed, keep, *inputs):
         n, M = len(TENSORS), len(config.mesh_ids)
+        if not torch.compiler.is_compiling():  # eager: the kernel itself (the custom op is for tracing)
+            return _forward_impl(_Call(config, seed, inputs[:n], inputs[n:n + M], inputs[n + M:]), keep)
         enc = _encode(config)
         with torch.no_grad():
             return _forward_op(list(inputs[:n]), list(inputs[n:n + M]), list(inputs[n + M:]), seed, keep, *enc)
@@ -593,6 +618,10 @@ class EstimatorJvp(Estimator):
 
 def apply(config: Config, seed: int, keep: bool, inputs):
     """((B, V, H, W, C) image, ids, token) = the estimator at ``inputs``."""
+    if (not keep and not torch.compiler.is_compiling() and _forward_ad._current_level < 0
+            and not any(x.requires_grad or _wrapped(x) for x in inputs)):  # nothing can be differentiated: no node
+        n, M = len(TENSORS), len(config.mesh_ids)
+        return _forward_impl(_Call(config, seed, inputs[:n], inputs[n:n + M], inputs[n + M:]), keep)
     if torch.compiler.is_compiling():
         if not any(x.requires_grad for x in inputs):  # nothing to differentiate: the kernel alone
             n, M = len(TENSORS), len(config.mesh_ids)
