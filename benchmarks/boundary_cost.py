@@ -1,6 +1,7 @@
 """What the boundary terms cost and what they buy, beside Mitsuba 3.
 
-Scenes (examples/scenes.py, 256x256, 16 spp, Gaussian filter): the bunny in
+Scenes (examples/scenes.py with smooth-shaded meshes in both renderers,
+256x256, 16 spp, Gaussian filter; Mitsuba with sample_border False): the bunny in
 front of a lit wall and a sphere above a floor with its shadow (both need
 boundary terms), and two black-background scenes (a sphere alone, where
 terms="auto" must cost nothing extra, and the bunny alone, which occludes
@@ -45,7 +46,21 @@ def black_scene(mesh, name, size):
                         torch.tensor([1.0, 0, 0], dtype=F64), 0.0)
 
 
+def smoothed(sc):
+    """The scene with smooth-shaded (vertex-normal) meshes, in both renderers: Mitsuba's projective
+    term cannot sample the brightness jumps between visible flat faces, so flat meshes would judge
+    that, not the silhouettes and shadows compared here."""
+    import dataclasses
+
+    meshes = [torchigd.Mesh(m.vertices, m.faces, albedo=m.albedo, smooth=True) for m in sc.meshes]
+    return dataclasses.replace(sc, meshes=meshes)
+
+
 def scene_list(size):
+    return [(name, smoothed(sc)) for name, sc in _scenes(size)]
+
+
+def _scenes(size):
     return [
         ("bunny before a lit wall", scenes.bunny_wall(size)),
         ("sphere above a floor", scenes.sphere_floor(size)),
@@ -84,7 +99,7 @@ class Mitsuba:
     def __init__(self, sc, size, spp, sppp, sppi):
         self.name = f"Mitsuba 3 sppp={sppp}, sppi={sppi}"
         cam = sc.cam
-        meshes = [dict(vertices=m.vertices, faces=m.faces, albedo=m.albedo) for m in sc.meshes]
+        meshes = [dict(vertices=m.vertices, faces=m.faces, albedo=m.albedo, smooth=True) for m in sc.meshes]
         lights = [(np.asarray(li.position), float(np.mean(li.intensity))) for li in sc.lights]
         eye, forward = np.asarray(cam.position), np.asarray(cam.rotation)[:, 2]  # OpenCV: z looks forward
         fov = float(np.degrees(2 * np.arctan(cam.width / (2 * cam.fx))))
@@ -96,17 +111,20 @@ class Mitsuba:
 
 
 def edge_work_ms(sc, terms, repeat=30):
-    """Time of planning and tracing the boundary-term samples alone (explain's edge count does exactly that)."""
-    from torchigd import _tracer
+    """Time of planning and tracing the boundary-term samples alone, the translations differentiated
+    (torchigd.explain's edge count runs exactly that work)."""
+    from torchigd import _op
     from torchigd.params import resolve
-    from torchigd.rendering import _paramset, _settings, choose_terms
+    from torchigd.rendering import _cameras, _config
 
-    r = resolve({}, sc.meshes, sc.lights, sc.cam)
-    choice = choose_terms(terms, sc.meshes, sc.lights, r, moving={"t"})  # the translations are differentiated
-    st = _settings(sc.meshes, sc.cam, SPP, 0, "gaussian", 0.0, None, choice, 4.0)
-    p = _paramset(r.tensors())
-    bvhs = [m.bvh for m in sc.meshes]
-    return 1e3 * interleaved_times({"e": lambda: _tracer.edge_counts(bvhs, st, p)}, repeat=repeat)["e"]
+    cams, _ = _cameras(sc.cam)
+    r = resolve({"translation": torch.zeros(len(sc.meshes), 3, dtype=F64)}, sc.meshes, sc.lights, cams)
+    config = _config(sc.meshes, sc.lights, cams, ("rgb",), SPP, "gaussian", None, terms, 4.0, r.dtype, r.mesh_grad)
+    needs = [k == "t" for k in _op.TENSORS] + [False] * (2 * len(sc.meshes))
+    call = _op._Call(config, 0, r.tensors, r.textures, r.vertex_colors, needs=needs)
+    bvhs, settings, arrays, looks = call.bvhs(), call.settings(True), call.arrays(), call.looks()
+    return 1e3 * interleaved_times({"e": lambda: _op._tracer().edge_counts(bvhs, settings, arrays, looks)},
+                                   repeat=repeat)["e"]
 
 
 def grad_error(system, ref, seeds):

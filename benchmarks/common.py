@@ -13,6 +13,24 @@ sys.path.insert(0, os.path.join(HERE, "..", "examples"))
 from render_bunny import bunny_scene  # noqa: E402
 
 
+def framed_scene(mesh, size, direction=(0.0, 0.0, 1.0), light_direction=(1.0, 2.0, 3.0)):
+    """The benchmarks' framing: a camera 2.2 mesh sizes from the mesh's centre along `direction`
+    (fov 30), one point light 3.7 sizes away along `light_direction`. Returns the camera, the
+    lights and a dict describing them (for other renderers)."""
+    import torchigd
+
+    lo, hi = mesh.bounds()
+    centre, diag = (lo + hi) / 2, float(np.linalg.norm(hi - lo))
+    d = np.asarray(direction, float) / np.linalg.norm(direction)
+    eye = centre + 2.2 * diag * d
+    cam = torchigd.Camera.look_at(eye=eye, target=centre, fov=30.0, width=size, height=size)
+    light_pos = centre + diag * np.asarray(light_direction, float)
+    light = torchigd.PointLight(light_pos, 20.0 * diag * diag)
+    desc = dict(vertices=mesh.vertices, faces=mesh.faces, eye=eye, target=centre, fov=30.0, size=size,
+                light_pos=light_pos, light_intensity=20.0 * diag * diag, distance=2.2 * diag)
+    return cam, [light], desc
+
+
 def scaled_bunny_scene(size=256):
     """The issue's benchmark scene: the bundled bunny centred and scaled x10,
     a camera 2.2 sizes away on +z (fov 30), one point light. Returns the mesh,
@@ -21,17 +39,56 @@ def scaled_bunny_scene(size=256):
 
     base, _, _ = bunny_scene(size)
     lo, hi = base.bounds()
-    centre = (lo + hi) / 2
-    vertices = (base.vertices - centre) * 10.0
+    vertices = (base.vertices - (lo + hi) / 2) * 10.0
     mesh = torchigd.Mesh(vertices, base.faces, albedo=(0.8, 0.75, 0.7))
-    diag = float(np.linalg.norm(hi - lo)) * 10.0
-    eye = np.array([0.0, 0.0, 2.2 * diag])
-    cam = torchigd.Camera.look_at(eye=eye, target=(0, 0, 0), fov=30.0, width=size, height=size)
-    light_pos = diag * np.array([1.0, 2.0, 3.0])
-    light = torchigd.PointLight(light_pos, 20.0 * diag * diag)
-    desc = dict(vertices=vertices, faces=base.faces, albedo=(0.8, 0.75, 0.7), eye=eye, fov=30.0, size=size,
-                light_pos=light_pos, light_intensity=20.0 * diag * diag, distance=2.2 * diag)
-    return mesh, cam, [light], desc
+    cam, lights, desc = framed_scene(mesh, size)
+    desc["albedo"] = (0.8, 0.75, 0.7)
+    return mesh, cam, lights, desc
+
+
+SPOT = os.path.join(HERE, "..", "examples", "data", "spot")
+FANDISK = os.path.join(HERE, "data", "fandisk.obj")
+FANDISK_URL = "https://raw.githubusercontent.com/alecjacobson/common-3d-test-models/master/data/fandisk.obj"
+
+
+def spot_mesh(texture=True, smooth=True):
+    """Keenan Crane's Spot (public domain, bundled in examples/data/spot)."""
+    import torchigd
+
+    return torchigd.Mesh.load(os.path.join(SPOT, "spot_triangulated.obj"),
+                              texture=os.path.join(SPOT, "spot_texture.png") if texture else None, smooth=smooth)
+
+
+def spot_scene(size=256, texture=True, smooth=True):
+    """Spot seen from the front-left, one point light (the speed benchmarks' second mesh)."""
+    mesh = spot_mesh(texture, smooth)
+    cam, lights, desc = framed_scene(mesh, size, direction=(0.9, 0.45, -1.4), light_direction=(-1.0, 1.5, -1.5))
+    return mesh, cam, lights, desc
+
+
+def fandisk_mesh():
+    """The fandisk CAD part (Hoppe et al. 1994), fetched once from alecjacobson/common-3d-test-models
+    into benchmarks/data (not redistributed here); None when it cannot be fetched."""
+    import torchigd
+
+    if not os.path.exists(FANDISK):
+        try:
+            import urllib.request
+
+            os.makedirs(os.path.dirname(FANDISK), exist_ok=True)
+            urllib.request.urlretrieve(FANDISK_URL, FANDISK)
+        except OSError as e:
+            print(f"fandisk: not available ({e}); skipped")
+            return None
+    return torchigd.Mesh.load(FANDISK, albedo=(0.7, 0.72, 0.75))
+
+
+def fandisk_scene(size=256):
+    mesh = fandisk_mesh()
+    if mesh is None:
+        return None
+    cam, lights, desc = framed_scene(mesh, size, direction=(1.0, 0.6, 0.8), light_direction=(1.5, 2.0, 1.0))
+    return mesh, cam, lights, desc
 
 
 def our_rays_only(meshes, cam, lights, spp):
@@ -120,4 +177,4 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-__all__ = ["fd_steps", "fd_translation_gradient", "bare_embree", "our_rays_only", "scaled_bunny_scene", "bunny_scene", "best_time", "interleaved_times", "markdown_table", "peak_rss_mb", "np"]
+__all__ = ["SPOT", "framed_scene", "spot_mesh", "spot_scene", "fandisk_mesh", "fandisk_scene", "fd_steps", "fd_translation_gradient", "bare_embree", "our_rays_only", "scaled_bunny_scene", "bunny_scene", "best_time", "interleaved_times", "markdown_table", "peak_rss_mb", "np"]

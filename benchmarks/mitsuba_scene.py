@@ -22,8 +22,11 @@ class MitsubaScene:
     in Mitsuba 3 (direct_projective: sppc = spp, with sppp / sppi samples for
     its primary and indirect (shadow) visibility terms)."""
 
-    def __init__(self, meshes, eye, target, fov, size, lights, moving, spp, sppp, sppi=0):
-        """meshes: list of dicts (vertices, faces, albedo); lights: list of (position, scalar intensity)."""
+    def __init__(self, meshes, eye, target, fov, size, lights, moving, spp, sppp, sppi=0, sample_border=False):
+        """meshes: list of dicts (vertices, faces, albedo; optional smooth: vertex normals instead of
+        face normals; or filename: an OBJ with UVs, and texture: an sRGB image); lights: list of
+        (position, scalar intensity). sample_border False: Mitsuba's silhouette term is wrong with
+        it on for a Gaussian filter (it is scaled by (W+2b)(H+2b)/(WH), open Mitsuba PR #1954)."""
         import drjit as dr
         import mitsuba as mi
         import trimesh
@@ -40,16 +43,23 @@ class MitsubaScene:
                 "to_world": mi.ScalarTransform4f().look_at(origin=list(map(float, eye)),
                                                            target=list(map(float, target)), up=[0, 1, 0]),
                 "film": {"type": "hdrfilm", "width": size, "height": size, "rfilter": {"type": "gaussian"},
-                         "pixel_format": "rgb", "sample_border": True},
+                         "pixel_format": "rgb", "sample_border": bool(sample_border)},
                 "sampler": {"type": "independent", "sample_count": spp},
             },
         }
         for i, m in enumerate(meshes):
-            path = os.path.join(self.tmp, f"mesh{i}.ply")
-            trimesh.Trimesh(m["vertices"], m["faces"], process=False).export(path)
-            scene[f"mesh{i}"] = {"type": "ply", "filename": path, "face_normals": True,
-                                 "bsdf": {"type": "diffuse",
-                                          "reflectance": {"type": "rgb", "value": list(map(float, m["albedo"]))}}}
+            if "filename" in m:
+                kind, path = "obj", m["filename"]
+            else:
+                kind, path = "ply", os.path.join(self.tmp, f"mesh{i}.ply")
+                trimesh.Trimesh(m["vertices"], m["faces"], process=False).export(path)
+            if "texture" in m:
+                reflectance = {"type": "bitmap", "filename": m["texture"], "filter_type": "bilinear",
+                               "wrap_mode": "repeat"}
+            else:
+                reflectance = {"type": "rgb", "value": list(map(float, m["albedo"]))}
+            scene[f"mesh{i}"] = {"type": kind, "filename": path, "face_normals": not m.get("smooth", False),
+                                 "bsdf": {"type": "diffuse", "reflectance": reflectance}}
         for i, (pos, intensity) in enumerate(lights):
             scene[f"light{i}"] = {"type": "point", "position": list(map(float, pos)),
                                   "intensity": {"type": "rgb", "value": [float(intensity)] * 3}}
@@ -97,9 +107,9 @@ class MitsubaScene:
         return float(loss.array[0]) if hasattr(loss, "array") else float(loss[0]), np.array([g.x[0], g.y[0], g.z[0]])
 
 
-class MitsubaBunny(MitsubaScene):
-    """The benchmark bunny scene (common.scaled_bunny_scene's description)."""
+class MitsubaFramed(MitsubaScene):
+    """A scene of common.framed_scene's description (one mesh, one point light)."""
 
-    def __init__(self, desc, spp, sppp):
-        super().__init__([desc], desc["eye"], [0, 0, 0], desc["fov"], desc["size"],
+    def __init__(self, desc, spp, sppp, **mesh_options):
+        super().__init__([{**desc, **mesh_options}], desc["eye"], desc["target"], desc["fov"], desc["size"],
                          [(desc["light_pos"], desc["light_intensity"])], 0, spp, sppp)

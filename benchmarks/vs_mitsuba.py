@@ -1,10 +1,14 @@
 """torchigd against bare Embree and Mitsuba 3, measured side by side.
 
-Scene: the bundled bunny centred and scaled x10, one point light, Gaussian
-filter, black background; loss mean(img^2); gradient with respect to the
-mesh's translation. Mitsuba 3.9.1 runs llvm_ad_rgb with direct_projective,
-interior only (sppc=spp, sppp=0, sppi=0) and with its primary-silhouette term
-(sppp=spp). Every time is the minimum of interleaved runs in this process
+Scene: the bundled bunny centred and scaled x10, smooth-shaded (vertex
+normals in both renderers), one point light, Gaussian filter, black
+background; loss mean(img^2); gradient with respect to the mesh's
+translation. Mitsuba 3.9.1 runs llvm_ad_rgb with direct_projective, interior
+only (sppc=spp, sppp=0, sppi=0) and in its most accurate documented
+configuration here: its primary-silhouette term (sppp=spp) with
+sample_border False (with face normals its projective term misses the
+brightness jumps between visible flat faces, and sample_border True scales
+its silhouette term wrongly for a Gaussian filter: Mitsuba PR #1954). Every time is the minimum of interleaved runs in this process
 after a warm-up (Mitsuba compiles on its first call; dr.sync_thread() is
 called before reading the clock).
 
@@ -28,11 +32,16 @@ import numpy as np
 import torch
 
 import torchigd
-from common import (HERE, bare_embree, fd_steps, fd_translation_gradient, interleaved_times, markdown_table,
-                    scaled_bunny_scene)
-from mitsuba_scene import MitsubaBunny, available
+from common import (HERE, SPOT, bare_embree, fd_steps, fd_translation_gradient, interleaved_times, markdown_table,
+                    scaled_bunny_scene, spot_scene)
+from mitsuba_scene import MitsubaFramed, available
 
 F64 = torch.float64
+
+
+def smooth_bunny(size):
+    mesh, cam, lights, desc = scaled_bunny_scene(size)
+    return torchigd.Mesh(mesh.vertices, mesh.faces, albedo=desc["albedo"], smooth=True), cam, lights, desc
 
 
 class Ours:
@@ -56,7 +65,7 @@ class Ours:
 class Mitsuba:
     def __init__(self, desc, spp, silhouettes):
         self.name = "Mitsuba 3 " + ("(sppp=spp)" if silhouettes else "(interior, sppp=0)")
-        self.m = MitsubaBunny(desc, spp, spp if silhouettes else 0)
+        self.m = MitsubaFramed(desc, spp, spp if silhouettes else 0, smooth=True)
         self.m.loss_and_grad(0)  # compile
 
     def forward(self, seed=0):
@@ -110,7 +119,7 @@ def main():
     # ---- speed at 16 spp, three sizes -----------------------------------------
     speed_rows = []
     for size in (64, 256, 512):
-        mesh, cam, lights, desc = scaled_bunny_scene(size)
+        mesh, cam, lights, desc = smooth_bunny(size)
         ours = Ours(mesh, cam, lights, 16)
         fns = {"bare": bare_embree(mesh, cam, lights, 16), "fwd": ours.forward,
                "fwdbwd": ours.loss_and_grad}
@@ -142,18 +151,33 @@ def main():
         say(f"Mitsuba not run: {why_not} (TORCHIGD_BENCH=1 bash scripts/setup.sh installs it)")
 
     # ---- accuracy against time, 256x256 ---------------------------------------
-    mesh, cam, lights, desc = scaled_bunny_scene(256)
+    mesh, cam, lights, desc = smooth_bunny(256)
     if why_not is None:
-        mi_img = MitsubaBunny(desc, 64, 0).image()
-        ours_img = torchigd.render(mesh, cam, {}, lights=lights, spp=64).numpy()
         say()
-        say(f"Image check: Mitsuba vs torchigd at 64 spp, mean |difference| / mean = "
-            f"{np.abs(mi_img - ours_img).mean() / ours_img.mean():.4f} (Monte Carlo noise level)")
+        say("Image checks at 256 spp, 128x128: mean |difference| / mean, Mitsuba vs torchigd, beside two torchigd "
+            "renders with different seeds (the Monte Carlo noise level):")
+        say()
+        checks = []
+        for name, spot, smooth in (("bunny, smooth", False, True), ("Spot, textured, flat", True, False),
+                                   ("Spot, textured, smooth", True, True)):
+            if spot:
+                m, c, ls, d = spot_scene(128, texture=True, smooth=smooth)
+                opts = dict(filename=os.path.join(SPOT, "spot_triangulated.obj"),
+                            texture=os.path.join(SPOT, "spot_texture.png"))
+            else:
+                m, c, ls, d = smooth_bunny(128)
+                opts = {}
+            a = torchigd.render(m, c, {}, lights=ls, spp=256).numpy()
+            b = torchigd.render(m, c, {}, lights=ls, spp=256, seed=1).numpy()
+            mi_img = MitsubaFramed(d, 256, 0, smooth=smooth, **opts).image()
+            checks.append([name, f"{np.abs(mi_img - a).mean() / a.mean():.4f}", f"{np.abs(b - a).mean() / a.mean():.4f}",
+                           f"{mi_img.mean() / a.mean():.4f}"])
+        say(markdown_table(["scene", "Mitsuba vs torchigd", "torchigd vs torchigd (noise)", "mean ratio"], checks))
     ref, ref_se = fd_reference(mesh, cam, lights, desc["distance"], ref_spp, range(100, 100 + (2 if args.quick else 3)))
     say(f"Finite-difference reference (torchigd, {ref_spp} spp): dLoss/dt = {np.array2string(ref, precision=6)}, "
         f"standard error {np.array2string(ref_se, precision=6)}")
     if why_not is None:
-        mi_fd = MitsubaBunny(desc, 256, 0).loss_fd(fd_steps(cam, desc["distance"]), seed=7)
+        mi_fd = MitsubaFramed(desc, 256, 0, smooth=True).loss_fd(fd_steps(cam, desc["distance"]), seed=7)
         say(f"The same finite differences of Mitsuba's own renders (256 spp, one seed): "
             f"{np.array2string(mi_fd, precision=6)}: the two renderers agree on the true derivative.")
     acc_rows, curves = [], {}

@@ -425,6 +425,7 @@ std::vector<ParamSet> Integrator::gradient(const double* grad_image, const Poll&
             SparseGrad sparse;
             try {
                 task_hits(k, cache, [&](const HitRecord& r) {
+                    if (!s_.wants_grad(r.mesh)) return;  // a static mesh: its samples add nothing
                     accumulate_gradient(evaluate_sample(r, c, true), r, c, w, g, acc, agrad ? &sparse : nullptr);
                 });
                 if (agrad) order.run(k, [&] { commit_sparse(sparse, *agrad); });
@@ -675,6 +676,7 @@ ParamSet shade_gradient(const MeshList& meshes, const std::vector<std::vector<Hi
             try {
                 for (size_t i = chunks[k].lo; i < chunks[k].hi; ++i) {
                     const HitRecord& r = recs[chunks[k].view][i];
+                    if (!s.wants_grad(r.mesh)) continue;
                     accumulate_gradient(evaluate_sample(r, c, false), r, c, w, g, acc, agrad ? &sparse : nullptr);
                 }
                 if (agrad) order.run(k, [&] { commit_sparse(sparse, *agrad); });

@@ -87,8 +87,7 @@ def fit(args):
     t_key, r_key = ("camera_translation", "camera_rotation") if args.camera else ("translation", "rotation")
     true_t = torch.zeros(3, dtype=F64)
     true_r = torch.tensor([0.0, 0.3, 0.0], dtype=F64) if not args.camera else torch.zeros(3, dtype=F64)
-    degrees = 3.0 if args.camera else (30.0 if (args.spot or args.mask) else 20.0)
-    dt, dr = perturbation(size, rng, 0.1 if args.camera else 0.2, degrees)
+    dt, dr = perturbation(size, rng, 0.1 if args.camera else 0.2, args.degrees)
     outputs = ("mask",) if args.mask else (("rgb", "depth") if args.depth else ("rgb",))
 
     def pose(t, r):
@@ -191,7 +190,8 @@ def save_figures(res, out):
         pass
 
 
-def main(argv=None):
+def parse_args(argv=None):
+    """The demo's options (defaults filled in per mode)."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--spot", action="store_true", help="the textured, smooth-shaded Spot under three lights")
     ap.add_argument("--mask", action="store_true", help="fit the silhouette (mask output) only")
@@ -209,6 +209,8 @@ def main(argv=None):
                          "alike for a distant object, and Adam walks along that valley), 30 for LM")
     ap.add_argument("--lr", type=float, default=None, help="Adam's learning rate (default 0.02; 0.05 with --camera)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the perturbation")
+    ap.add_argument("--degrees", type=float, default=None,
+                    help="rotation of the start pose (default 20; 30 with --spot or --mask; 3 with --camera)")
     ap.add_argument("--out", default="out")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
@@ -218,6 +220,13 @@ def main(argv=None):
         args.iters = 30 if args.solver == "lm" else (400 if args.camera else 200)
     if args.lr is None:
         args.lr = 0.05 if args.camera else 0.02
+    if args.degrees is None:
+        args.degrees = 3.0 if args.camera else (30.0 if (args.spot or args.mask) else 20.0)
+    return args
+
+
+def main(argv=None):
+    args = parse_args(argv)
     res = fit(args)
     save_figures(res, args.out)
     t_err, r_err = res["history"][-1, 1], res["history"][-1, 2]

@@ -232,3 +232,25 @@ def test_shade_runs_on_all_threads_with_the_same_result():
     two = torchigd.trace(mesh, cam, p, lights=lights, spp=8, threads=2)
     moved = {"translation": torch.tensor([0.07, 0.01, 0], dtype=F64)}
     assert torch.equal(torchigd.shade(one, moved), torchigd.shade(two, moved))
+
+
+def test_a_static_row_of_the_translation_tensor_costs_no_backward_work_and_changes_no_gradient():
+    """Issue 15 item 3: a wall passed in the same (M, 3) tensor without grad is marked static (its
+    samples skip the backward), and the moving mesh's gradient is the one computed with every row live."""
+    from conftest import smooth_weight
+    from torchigd.params import resolve
+
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "examples"))
+    import scenes
+
+    sc = scenes.bunny_wall(24)
+    live = torch.zeros(2, 3, dtype=torch.float64, requires_grad=True)
+    (torchigd.render(sc.meshes, sc.cam, {"translation": live}, lights=sc.lights, spp=4) * smooth_weight(24, 24)
+     ).sum().backward()
+    bunny = torch.zeros(3, dtype=torch.float64, requires_grad=True)
+    stacked = torch.stack([bunny, torch.zeros(3, dtype=torch.float64)])
+    assert resolve({"translation": stacked}, sc.meshes, sc.lights, [sc.cam]).mesh_grad == (True, False)
+    (torchigd.render(sc.meshes, sc.cam, {"translation": stacked}, lights=sc.lights, spp=4) * smooth_weight(24, 24)
+     ).sum().backward()
+    assert torch.equal(bunny.grad, live.grad[0])
+    assert live.grad[1].abs().sum() > 0  # the wall's row was live in the first call

@@ -34,7 +34,7 @@ def scalar_fd(meshes, cam, lights, key, direction, h, weight, spp, seeds, base=N
 
 
 def scalar_grad(meshes, cam, lights, key, direction, weight, spp, seeds, base=None, **kw):
-    """Per-seed interior gradients of sum(weight * I) along `direction` (reverse mode)."""
+    """Per-seed gradients of sum(weight * I) along `direction` (reverse mode; render's terms, default auto)."""
     base = {} if base is None else dict(base)
     out = []
     for s in seeds:

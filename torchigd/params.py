@@ -126,13 +126,13 @@ def _tensor(value, name: str) -> torch.Tensor:
     return value
 
 
-def _hint(key: str, shape: tuple, count: int, mesh=None) -> str:
+def _hint(key: str, shape: tuple, count: int, width: int, mesh=None) -> str:
     if key in ("rotation", "camera_rotation") and shape[-2:] == (3, 3):
         return " (a rotation matrix? params take axis-angle vectors: torchigd.matrix_to_axis_angle(R))"
     if key == "albedo" and mesh is not None and len(shape) == 2 and shape[0] in (len(mesh.faces), len(mesh.vertices)):
         return " (per-face or per-vertex colours? use Mesh(face_colors=...) or params['vertex_colors'])"
-    if count == 1 and len(shape) == 2:
-        return f" (a batch of {shape[0]}? batches are explicit: pass shape ({shape[0]}, 1, {shape[1]}), or torch.func.vmap)"
+    if count == 1 and len(shape) == 2 and shape[1] == width:
+        return f" (a batch of {shape[0]}? batches are explicit: pass shape ({shape[0]}, 1, {width}), or torch.func.vmap)"
     return ""
 
 
@@ -160,7 +160,7 @@ def _items(key: str, value, count: int, width: int, what: str, shared: bool = Fa
         return shape[0], value
     pretty = " or ".join(str(f) for f in forms) + f", or (B, {count}, {width}) for a batch of B"
     raise ValueError(f"params[{key!r}]: expected shape {pretty} for {count} {what}, got {shape}"
-                     + _hint(key, shape, count, mesh))
+                     + _hint(key, shape, count, width, mesh))
 
 
 def _per_mesh_list(key: str, value, meshes, default):
