@@ -49,7 +49,7 @@ class MitsubaScene:
         }
         for i, m in enumerate(meshes):
             if "filename" in m:
-                kind, path = "obj", m["filename"]
+                kind, path = os.path.splitext(m["filename"])[1][1:], m["filename"]
             else:
                 kind, path = "ply", os.path.join(self.tmp, f"mesh{i}.ply")
                 trimesh.Trimesh(m["vertices"], m["faces"], process=False).export(path)
@@ -105,6 +105,26 @@ class MitsubaScene:
         g = dr.grad(t)
         dr.sync_thread()
         return float(loss.array[0]) if hasattr(loss, "array") else float(loss[0]), np.array([g.x[0], g.y[0], g.z[0]])
+
+
+def write_ply(mesh, path):
+    """A torchigd Mesh as an ASCII PLY with its own vertex split, uv (flipped to Mitsuba's v-down PLY
+    convention) and the shading normals torchigd uses (welded across UV seams), so that Mitsuba
+    shades with the same normals rather than ones it recomputes per split vertex."""
+    V, F = mesh.vertices, mesh.faces
+    normals = np.zeros_like(V)
+    normals[F.reshape(-1)] = mesh.corner_normals.reshape(-1, 3)
+    uv = np.zeros((len(V), 2))
+    if mesh.corner_uv is not None:
+        uv[F.reshape(-1)] = mesh.corner_uv.reshape(-1, 2)
+    with open(path, "w") as f:
+        f.write(f"ply\nformat ascii 1.0\nelement vertex {len(V)}\n"
+                + "".join(f"property float {c}\n" for c in ("x", "y", "z", "nx", "ny", "nz", "u", "v"))
+                + f"element face {len(F)}\nproperty list uchar int vertex_indices\nend_header\n")
+        for p, n, t in zip(V, normals, uv):
+            f.write(f"{p[0]:.9g} {p[1]:.9g} {p[2]:.9g} {n[0]:.9g} {n[1]:.9g} {n[2]:.9g} {t[0]:.9g} {1 - t[1]:.9g}\n")
+        for a in F:
+            f.write(f"3 {a[0]} {a[1]} {a[2]}\n")
 
 
 class MitsubaFramed(MitsubaScene):

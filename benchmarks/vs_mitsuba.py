@@ -26,6 +26,7 @@ import argparse
 import os
 import subprocess
 import sys
+import tempfile
 import textwrap
 
 import numpy as np
@@ -34,7 +35,7 @@ import torch
 import torchigd
 from common import (HERE, SPOT, bare_embree, fd_steps, fd_translation_gradient, interleaved_times, markdown_table,
                     scaled_bunny_scene, spot_scene)
-from mitsuba_scene import MitsubaFramed, available
+from mitsuba_scene import MitsubaFramed, available, write_ply
 
 F64 = torch.float64
 
@@ -154,25 +155,37 @@ def main():
     mesh, cam, lights, desc = smooth_bunny(256)
     if why_not is None:
         say()
-        say("Image checks at 256 spp, 128x128: mean |difference| / mean, Mitsuba vs torchigd, beside two torchigd "
-            "renders with different seeds (the Monte Carlo noise level):")
+        say("Image checks at 256 spp, 128x128: mean |difference| / mean of the torchigd image, Mitsuba vs "
+            "torchigd beside Mitsuba vs Mitsuba with another seed (its Monte Carlo noise; its independent "
+            "sampler is noisier than torchigd's stratified one):")
         say()
         checks = []
-        for name, spot, smooth in (("bunny, smooth", False, True), ("Spot, textured, flat", True, False),
-                                   ("Spot, textured, smooth", True, True)):
+        ply = os.path.join(tempfile.mkdtemp(prefix="tigd_ply_"), "spot.ply")
+        for name, spot, smooth, own_normals in (("bunny, smooth", False, True, False),
+                                                ("Spot, textured, flat", True, False, False),
+                                                ("Spot, textured, smooth (Mitsuba's normals)", True, True, False),
+                                                ("Spot, textured, smooth (torchigd's normals given to Mitsuba)", True,
+                                                 True, True)):
             if spot:
                 m, c, ls, d = spot_scene(128, texture=True, smooth=smooth)
                 opts = dict(filename=os.path.join(SPOT, "spot_triangulated.obj"),
                             texture=os.path.join(SPOT, "spot_texture.png"))
+                if own_normals:
+                    write_ply(m, ply)
+                    opts["filename"] = ply
             else:
                 m, c, ls, d = smooth_bunny(128)
                 opts = {}
             a = torchigd.render(m, c, {}, lights=ls, spp=256).numpy()
-            b = torchigd.render(m, c, {}, lights=ls, spp=256, seed=1).numpy()
-            mi_img = MitsubaFramed(d, 256, 0, smooth=smooth, **opts).image()
-            checks.append([name, f"{np.abs(mi_img - a).mean() / a.mean():.4f}", f"{np.abs(b - a).mean() / a.mean():.4f}",
-                           f"{mi_img.mean() / a.mean():.4f}"])
-        say(markdown_table(["scene", "Mitsuba vs torchigd", "torchigd vs torchigd (noise)", "mean ratio"], checks))
+            mi = MitsubaFramed(d, 256, 0, smooth=smooth, **opts)
+            i0, i1 = mi.image(0), mi.image(1)
+            checks.append([name, f"{np.abs(i0 - a).mean() / a.mean():.4f}", f"{np.abs(i1 - i0).mean() / a.mean():.4f}",
+                           f"{i0.mean() / a.mean():.4f}"])
+        say(markdown_table(["scene", "Mitsuba vs torchigd", "Mitsuba vs Mitsuba (noise)", "mean ratio"], checks))
+        say()
+        say("Mitsuba recomputes vertex normals per vertex of the file, which splits vertices along UV seams; "
+            "torchigd welds them (the surface is smooth across a seam). Given torchigd's normals, Mitsuba "
+            "agrees to its noise.")
     ref, ref_se = fd_reference(mesh, cam, lights, desc["distance"], ref_spp, range(100, 100 + (2 if args.quick else 3)))
     say(f"Finite-difference reference (torchigd, {ref_spp} spp): dLoss/dt = {np.array2string(ref, precision=6)}, "
         f"standard error {np.array2string(ref_se, precision=6)}")

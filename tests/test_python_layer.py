@@ -254,3 +254,12 @@ def test_a_static_row_of_the_translation_tensor_costs_no_backward_work_and_chang
      ).sum().backward()
     assert torch.equal(bunny.grad, live.grad[0])
     assert live.grad[1].abs().sum() > 0  # the wall's row was live in the first call
+
+
+def test_trace_takes_terms_like_render_and_refuses_boundary_terms():
+    s = trimesh.creation.icosphere(subdivisions=1)
+    cam = torchigd.Camera.look_at((0, 0, 4), (0, 0, 0), fov=30, width=8, height=8)
+    samples = torchigd.trace(s, cam, {}, spp=1, terms="interior")
+    assert torchigd.shade(samples, {}).shape == (8, 8, 3)
+    with pytest.raises(ValueError, match="terms: trace/shade evaluate the interior estimator"):
+        torchigd.trace(s, cam, {}, spp=1, terms="auto")

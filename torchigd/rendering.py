@@ -210,8 +210,16 @@ class Samples:
 
 
 def trace(meshes, cam, params=None, *, lights=(), spp=16, seed=0, filter="gaussian", background=0.0,
-          threads=None, outputs=None) -> Samples:
-    """Traces the samples of a render once (no gradient) and keeps those that hit a mesh (see Samples)."""
+          threads=None, terms="interior", outputs=None) -> Samples:
+    """Traces the samples of a render once (no gradient) and keeps those that hit a mesh (see Samples).
+
+    ``terms`` exists for the signature's sake and must be "interior": ``shade`` evaluates the
+    interior estimator R(t; t0), whose exact derivatives are the interior term; the boundary terms
+    are not derivatives of it and come with ``render``. The samples stay in memory while the
+    result lives (it grows with spp)."""
+    if terms != "interior":
+        raise ValueError(f"terms: trace/shade evaluate the interior estimator only, expected 'interior', got "
+                         f"{terms!r} (render computes the boundary terms)")
     meshes = as_mesh_list(meshes)
     lights = as_light_list(lights)
     cams, views = _cameras(cam)
