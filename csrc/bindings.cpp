@@ -325,12 +325,14 @@ PYBIND11_MODULE(_tracer, m) {
                          double light_rmin_rel, double ray_eps_rel, double grazing_cos, int threads,
                          std::vector<uint8_t> mesh_grad, bool scene_grad, bool primary_edges, bool shadow_edges,
                          double edge_spp, std::vector<uint8_t> primary_meshes, std::vector<uint8_t> shadow_meshes,
-                         std::vector<int> intersection_pairs) {
+                         std::vector<int> intersection_pairs, int sampler) {
                  Settings s;
                  s.width = width;
                  s.height = height;
                  s.filter = Filter::make(filter);
                  s.spp = spp;
+                 if (sampler < 0 || sampler > 1) throw std::invalid_argument("sampler: 0 lattice, 1 mirrored");
+                 s.pattern = static_cast<PixelPattern>(sampler);
                  s.seed = seed;
                  if (channels.size() != 6) throw std::invalid_argument("channels: (rgb, mask, depth, normal, uv, ids)");
                  s.channels = Channels::make(channels[0], channels[1], channels[2], channels[3], channels[4], channels[5]);
@@ -368,7 +370,7 @@ PYBIND11_MODULE(_tracer, m) {
              py::arg("mesh_grad") = std::vector<uint8_t>{}, py::arg("scene_grad") = true,
              py::arg("primary_edges") = false, py::arg("shadow_edges") = false, py::arg("edge_spp") = 4.0,
              py::arg("primary_meshes") = std::vector<uint8_t>{}, py::arg("shadow_meshes") = std::vector<uint8_t>{},
-             py::arg("intersection_pairs") = std::vector<int>{})
+             py::arg("intersection_pairs") = std::vector<int>{}, py::arg("sampler") = 0)
         .def_property_readonly("band", [](const Settings& s) { return s.filter.band(); })
         .def_property_readonly("channels", [](const Settings& s) { return s.channels.count; });
 

@@ -239,7 +239,7 @@ void Integrator::for_each_packet(int band, PacketFn&& fn) const {
                 const PixelShift shift = pixel_shift(s_.seed, key(px, py));
                 for (int s = 0; s < s_.spp; ++s) {
                     double ox, oy;
-                    pixel_sample(shift, static_cast<uint32_t>(s), ox, oy);
+                    pixel_sample(shift, static_cast<uint32_t>(s), s_.pattern, ox, oy);
                     us[lanes] = px + ox;
                     vs[lanes] = py + oy;
                     valid[lanes] = -1;
@@ -267,7 +267,7 @@ void Integrator::for_each_packet(int band, PacketFn&& fn) const {
             for (int s = 0; s < s_.spp; ++s) {
                 for (int i = 0; i < 16; ++i) {
                     double ox, oy;
-                    pixel_sample(shifts[i], static_cast<uint32_t>(s), ox, oy);
+                    pixel_sample(shifts[i], static_cast<uint32_t>(s), s_.pattern, ox, oy);
                     us[i] = bx + i % kPacket + ox;
                     vs[i] = by + i / kPacket + oy;
                 }

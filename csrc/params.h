@@ -9,6 +9,7 @@
 #include "camera.h"
 #include "filter.h"
 #include "linalg.h"
+#include "sampler.h"
 
 namespace tigd {
 
@@ -100,6 +101,7 @@ struct Settings {
     int width = 0, height = 0;
     Filter filter;
     int spp = 1;
+    PixelPattern pattern = PixelPattern::Lattice;  // where a pixel's samples lie (sampler.h)
     uint64_t seed = 0;
     Channels channels;
     std::vector<LightKind> light_kind;  // L

@@ -27,11 +27,27 @@ inline PixelShift pixel_shift(uint64_t seed, uint64_t pixel_key) {
     return {to_unit(h), to_unit(mix64(h ^ 0xA24BAED4963EE407ull))};
 }
 
-inline void pixel_sample(const PixelShift& shift, uint32_t s, double& ox, double& oy) {
+// Lattice: sample s is lattice point s. Mirrored: samples come in groups of
+// four, lattice point s / 4 and its reflections about the pixel centre
+// (through the centre, then in x, then in y). Each sample is still uniform
+// over the pixel (unbiased), but a group's offsets from the centre cancel in
+// every odd power of x or y: the filter derivative W' is odd, so its
+// sample-to-sample noise (the filter-motion term's main noise where the
+// radiance is smooth) mostly cancels within a group. 1 or 2 spp: the first
+// members of a group (2 spp: an antithetic pair).
+enum class PixelPattern : int { Lattice = 0, Mirrored = 1 };  // torchigd default: Mirrored
+
+inline void pixel_sample(const PixelShift& shift, uint32_t s, PixelPattern pattern, double& ox, double& oy) {
     constexpr double a1 = 0.7548776662466927, a2 = 0.5698402909980532;
-    const double fx = shift.x + a1 * s, fy = shift.y + a2 * s;
+    const uint32_t point = pattern == PixelPattern::Mirrored ? s >> 2 : s;
+    const double fx = shift.x + a1 * point, fy = shift.y + a2 * point;
     ox = fx - static_cast<double>(static_cast<int64_t>(fx));  // fx >= 0: truncation is floor
     oy = fy - static_cast<double>(static_cast<int64_t>(fy));
+    if (pattern == PixelPattern::Mirrored) {
+        const uint32_t member = s & 3u;
+        if (member == 1 || member == 2) ox = 1.0 - ox;
+        if (member == 1 || member == 3) oy = 1.0 - oy;
+    }
 }
 
 }  // namespace tigd

@@ -1,5 +1,6 @@
 """Same seed, same bits: across calls, thread counts and interleaved renders."""
 import numpy as np
+import pytest
 import torch
 
 import torchigd
@@ -27,12 +28,15 @@ def test_bitwise_across_threads_and_calls(bunny):
     assert np.array_equal(img, ref_img) and np.array_equal(grad, ref_grad)
 
 
-def test_seed_changes_noise(bunny):
+@pytest.mark.parametrize("sampler", ["lattice", "mirrored"])
+def test_seed_changes_noise(bunny, sampler):
+    # 2 spp: the mirrored sampler's antithetic pair makes a noisier image than the lattice's two
+    # points (about 20 % against 19 % here; its gradients are the less noisy, results_sampler.md)
     cam, lights = bunny_view(bunny, 32)
-    a = torchigd.render(bunny, cam, {}, lights=lights, spp=2, seed=0)
-    b = torchigd.render(bunny, cam, {}, lights=lights, spp=2, seed=1)
+    a = torchigd.render(bunny, cam, {}, lights=lights, spp=2, seed=0, sampler=sampler)
+    b = torchigd.render(bunny, cam, {}, lights=lights, spp=2, seed=1, sampler=sampler)
     assert not torch.equal(a, b)
-    assert (a - b).abs().mean() < 0.2 * a.abs().mean()
+    assert (a - b).abs().mean() < 0.25 * a.abs().mean()
 
 
 def test_forward_mode_deterministic(sphere):

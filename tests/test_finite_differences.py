@@ -74,3 +74,30 @@ def test_bunny_gradient_image_figure(bunny):
     err = rel_l1(box3(g), box3(fd))
     print(f"bunny gradient image (moving up): relative L1 {err:.3f} after 3x3 smoothing")
     assert np.isfinite(err) and err < 0.5
+
+
+def test_flat_ridge_crease_moves_with_the_mesh():
+    """Two flat quads meeting in a ridge, lit from one side: the crease is a brightness jump inside the
+    mesh (no silhouette, no occlusion) that moves with it. The interior term carries it (the filter
+    moves with the samples on both sides); Mitsuba 3's projective term samples only silhouettes and
+    gets such scenes wrong with flat normals (README, "Beside Mitsuba")."""
+    v = np.array([[0, -1, 0.5], [0, 1, 0.5], [-1, -1, 0], [-1, 1, 0], [1, -1, 0], [1, 1, 0]], float)
+    f = np.array([[0, 3, 2], [0, 1, 3], [0, 5, 1], [0, 4, 5]])  # facing the camera (+z)
+    ridge = torchigd.Mesh(v, f)
+    size = 48
+    cam = torchigd.Camera.look_at(eye=(0, 0, 4), target=(0, 0, 0), fov=30, width=size, height=size)
+    lights = [torchigd.PointLight((2.0, 0.5, 3.0), 25.0)]
+    img = torchigd.render(ridge, cam, {}, lights=lights, spp=16).numpy()
+    row = img[size // 2, :, 0]
+    assert row[size // 2 + 4] > 1.5 * row[size // 2 - 4] > 0  # the lit face is brighter: a crease jump
+    # a weight that changes across the crease, so that its motion matters to the loss
+    xx = np.linspace(-1, 1, size)[None, :, None] * np.ones((size, 1, 3))
+    w = torch.tensor(np.exp(-4 * xx ** 2))
+    for d in ([1.0, 0, 0], [0.0, 0.0, 1.0]):
+        d = torch.tensor(d, dtype=F64)
+        grads = scalar_grad(ridge, cam, lights, "translation", d, w, spp=32, seeds=range(4))
+        fds = scalar_fd(ridge, cam, lights, "translation", d, 0.5 * pixel_world_size(cam, 4.0), w, spp=128,
+                        seeds=range(100, 103))
+        ok, diff, se = agree(grads, fds)
+        print(f"ridge {d.tolist()}: {grads.mean():.4f} +- {grads.std() / 2:.4f}, FD {fds.mean():.4f}")
+        assert ok, (grads, fds, diff, se)

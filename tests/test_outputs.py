@@ -59,8 +59,17 @@ def test_mask_and_depth_match_trimesh_ray_casts():
         zsum.reshape(-1)[ray] += (loc - cam.position) @ cam.rotation[:, 2]
     ref_mask, ref_depth = hits / 64, zsum / 64
     full, empty = ref_mask == 1, ref_mask == 0
+    # "away from edges": not next to a pixel the reference sees partly covered (a pixel of coverage
+    # 0.99 looks full to 64 random rays about half the time)
+    edge = ~(full | empty)
+    near = np.zeros_like(edge)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            near |= np.roll(np.roll(edge, dy, 0), dx, 1)
     mask = out["mask"].double().numpy()
-    agree_px = np.mean(np.where(full, mask > 0.999, True) & np.where(empty, mask == 0, True))
+    judged = ~near
+    assert judged.mean() > 0.7  # most of the image is judged
+    agree_px = np.mean((np.where(full, mask > 0.999, True) & np.where(empty, mask == 0, True))[judged])
     assert agree_px >= 0.995, agree_px
     rel = np.abs(out["depth"].double().numpy()[full] - ref_depth[full]) / ref_depth[full]
     print(f"mask agreement {agree_px:.4f}; depth relative error mean {rel.mean():.2e}, max {rel.max():.2e}")

@@ -31,6 +31,7 @@ from . import _checks
 
 F64 = torch.float64
 FILTERS = {"box": 0, "tent": 1, "gaussian": 2}
+SAMPLERS = {"lattice": 0, "mirrored": 1}  # csrc/sampler.h: PixelPattern
 OUTPUTS = ("rgb", "mask", "depth", "normal", "uv", "mesh_id", "face_id")
 # channels per float output, in the order the kernels lay them out
 CHANNELS = {"rgb": 3, "mask": 1, "depth": 1, "normal": 3, "uv": 2}
@@ -74,6 +75,7 @@ class Config(NamedTuple):
     out_dtype: str        # "float16" / "bfloat16" / "float32" / "float64"
     records: int = 0      # shade(): the id of the traced samples (0: render)
     mesh_grad: tuple = ()  # per mesh: whether its parameters may be differentiated (empty: all)
+    sampler: int = 0      # SAMPLERS: where a pixel's samples lie
 
     @property
     def channels(self) -> int:
@@ -86,7 +88,7 @@ class Config(NamedTuple):
 
 def _encode(c: Config) -> tuple:
     """A Config as the kernels' arguments (custom ops take ints, floats, bools and strings)."""
-    ints = [c.width, c.height, c.spp, c.filter, c.threads, c.records] + [int(f) for f in c.flags()]
+    ints = [c.width, c.height, c.spp, c.filter, c.threads, c.records] + [int(f) for f in c.flags()] + [c.sampler]
     return list(c.mesh_ids), list(c.light_kinds), ints, [float(c.edge_spp)], f"{c.terms}|{c.out_dtype}", \
         [bool(x) for x in c.mesh_grad]
 
@@ -99,7 +101,7 @@ def _decode(mesh_ids, light_kinds, ints, floats, strings, mesh_grad) -> Config:
         outputs += ("mesh_id", "face_id")
     terms, out_dtype = strings.split("|")
     return Config(tuple(mesh_ids), tuple(light_kinds), width, height, spp, filt, outputs, threads, terms, floats[0],
-                  out_dtype, records, tuple(mesh_grad))
+                  out_dtype, records, tuple(mesh_grad), ints[12])
 
 
 # ---- registries --------------------------------------------------------------------------------
@@ -256,7 +258,8 @@ class _Call:
             shadow_edges=bool(choice and choice.shadow), edge_spp=float(c.edge_spp),
             primary_meshes=_mask(choice.primary_meshes if choice else None),
             shadow_meshes=_mask(choice.shadow_meshes if choice else None),
-            intersection_pairs=[i for pair in (choice.intersections if choice else []) for i in pair])
+            intersection_pairs=[i for pair in (choice.intersections if choice else []) for i in pair],
+            sampler=c.sampler)
 
     def bvhs(self):
         return [m.bvh for m in self.meshes]

@@ -42,11 +42,11 @@ class Explanation:
 
 
 def explain(meshes, cam, params=None, *, lights=(), terms="auto", wrt=None, spp=16, seed=0, filter="gaussian",
-            background=0.0, threads=None, edge_spp=4.0, outputs=None) -> Explanation:
+            background=0.0, threads=None, edge_spp=4.0, outputs=None, sampler="mirrored") -> Explanation:
     """Reports the gradient terms ``render`` computes for this scene, and why.
 
     Args:
-        meshes, cam, params, lights, terms, spp, seed, filter, background, threads, edge_spp, outputs:
+        meshes, cam, params, lights, terms, spp, seed, filter, background, threads, edge_spp, outputs, sampler:
             as for ``render`` (the same keyword-only signature).
         wrt: params keys to treat as differentiated. Default: what render would treat so, the keys
             whose tensors require grad (or carry a forward-mode tangent); none: the interior term alone.
@@ -69,7 +69,8 @@ def explain(meshes, cam, params=None, *, lights=(), terms="auto", wrt=None, spp=
             raise ValueError(f"wrt: {k!r} is not a params key (expected some of {list(KEYS)} or 'background')")
     detached = {k: (v.detach() if hasattr(v, "detach") else v) for k, v in params.items()}
     r = resolve(detached, meshes, lights, cams, background.detach() if hasattr(background, "detach") else background)
-    config = _config(meshes, lights, cams, names, spp, filter, threads, terms, edge_spp, r.dtype, r.mesh_grad)
+    config = _config(meshes, lights, cams, names, spp, filter, threads, terms, edge_spp, r.dtype, r.mesh_grad,
+                     sampler=sampler)
     moving = {RESOLVED.get(k, k) for k in wrt}
     needs = [k in moving for k in _op.TENSORS] + [False] * (2 * len(meshes))
     call = _op._Call(config, _seed(seed), r.tensors, r.textures, r.vertex_colors, needs=needs)

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from . import _checks, _op
-from ._op import FILTERS, OUTPUTS, Config
+from ._op import FILTERS, OUTPUTS, SAMPLERS, Config
 from .camera import Camera
 from .params import resolve
 from .scene import as_light_list, as_mesh_list
@@ -68,15 +68,18 @@ def _seed(seed) -> int:
     return seed - 2**64 if seed >= 2**63 else seed  # the kernels take int64: the same 64 bits
 
 
-def _config(meshes, lights, cams, outputs, spp, filter, threads, terms, edge_spp, dtype, mesh_grad, records=0):
+def _config(meshes, lights, cams, outputs, spp, filter, threads, terms, edge_spp, dtype, mesh_grad, records=0,
+            sampler="mirrored"):
     spp = _checks.positive_int(spp, "spp", _checks.MAX_SPP)
     if not isinstance(filter, str) or filter not in FILTERS:
         raise ValueError(f"filter: expected one of {sorted(FILTERS)}, got {filter!r}")
+    if not isinstance(sampler, str) or sampler not in SAMPLERS:
+        raise ValueError(f"sampler: expected one of {sorted(SAMPLERS)}, got {sampler!r}")
     threads = 0 if threads is None else _checks.positive_int(threads, "threads")
     return Config(tuple(m._uid for m in meshes), tuple(l.kind for l in lights), cams[0].width, cams[0].height, spp,
                   FILTERS[filter], outputs, threads, check_terms(terms),
                   _checks.non_negative_float(edge_spp, "edge_spp", _checks.MAX_SPP), str(dtype).split(".")[-1],
-                  records, tuple(mesh_grad))
+                  records, tuple(mesh_grad), SAMPLERS[sampler])
 
 
 def _may_differentiate(r) -> bool:
@@ -112,7 +115,7 @@ def _split(img, ids, config: Config, batched: bool, views: bool, device):
 
 
 def render(meshes, cam, params=None, *, lights=(), spp=16, seed=0, filter="gaussian", background=0.0,
-           threads=None, terms="auto", edge_spp=4.0, outputs=None):
+           threads=None, terms="auto", edge_spp=4.0, outputs=None, sampler="mirrored"):
     """Renders ``meshes`` seen by ``cam``; differentiable with respect to ``params`` and ``background``.
 
     Args:
@@ -131,6 +134,11 @@ def render(meshes, cam, params=None, *, lights=(), spp=16, seed=0, filter="gauss
         edge_spp: boundary-term samples per pixel of edge length (cost of the backward only).
         outputs: None for the rgb image alone, or a tuple of "rgb", "mask", "depth", "normal",
             "uv", "mesh_id", "face_id": then a dict of them, all from the same samples.
+        sampler: where a pixel's samples lie: "mirrored" (default: points of a randomly shifted
+            rank-1 lattice, each with its three reflections about the pixel centre, so the
+            filter-motion noise of gradients mostly cancels within each group of four; best with
+            spp a multiple of 4) or "lattice" (the lattice alone: a less noisy image below 8 spp,
+            noisier gradients). Both are unbiased; benchmarks/results_sampler.md measures them.
 
     Returns:
         (H, W, 3) linear radiance, row 0 at the top, in the promoted dtype of ``params`` (see
@@ -145,7 +153,8 @@ def render(meshes, cam, params=None, *, lights=(), spp=16, seed=0, filter="gauss
     names = _outputs(outputs)
     seed = _seed(seed)
     r = resolve(params, meshes, lights, cams, background)
-    config = _config(meshes, lights, cams, names, spp, filter, threads, terms, edge_spp, r.dtype, r.mesh_grad)
+    config = _config(meshes, lights, cams, names, spp, filter, threads, terms, edge_spp, r.dtype, r.mesh_grad,
+                     sampler=sampler)
     keep = _may_differentiate(r)
     if keep and filter == "box":
         _warn_once("box", "filter='box' has zero derivative inside its support, so interior gradients miss the "
@@ -210,7 +219,7 @@ class Samples:
 
 
 def trace(meshes, cam, params=None, *, lights=(), spp=16, seed=0, filter="gaussian", background=0.0,
-          threads=None, terms="interior", outputs=None) -> Samples:
+          threads=None, terms="interior", outputs=None, sampler="mirrored") -> Samples:
     """Traces the samples of a render once (no gradient) and keeps those that hit a mesh (see Samples).
 
     ``terms`` exists for the signature's sake and must be "interior": ``shade`` evaluates the
@@ -228,7 +237,7 @@ def trace(meshes, cam, params=None, *, lights=(), spp=16, seed=0, filter="gaussi
     r = resolve(params, meshes, lights, cams, background)
     if r.batched:
         raise ValueError("params: trace takes unbatched params (trace each batch element on its own)")
-    config = _config(meshes, lights, cams, names, spp, filter, threads, "interior", 0.0, r.dtype, ())
+    config = _config(meshes, lights, cams, names, spp, filter, threads, "interior", 0.0, r.dtype, (), sampler=sampler)
     call = _op._Call(config, seed, r.tensors, r.textures, r.vertex_colors)
     records = _op._tracer().trace_records(call.bvhs(), call.settings(False), call.arrays(), call.looks())
     return Samples(records, meshes, lights, cams, views, config, seed, background)
@@ -252,7 +261,7 @@ def shade(samples: Samples, params=None, *, outputs=None):
     r = resolve(params, samples.meshes, samples.lights, samples.cameras, samples.background)
     c = samples.config
     config = Config(c.mesh_ids, c.light_kinds, c.width, c.height, c.spp, c.filter, c.outputs, c.threads, "interior",
-                    0.0, str(r.dtype).split(".")[-1], samples.id, tuple(r.mesh_grad))
+                    0.0, str(r.dtype).split(".")[-1], samples.id, tuple(r.mesh_grad), c.sampler)
     img, ids, _ = _op.apply(config, samples.seed, False, r.inputs())
     out = _split(img, ids, config, r.batched, samples.views, r.device)
     return out if outputs is not None else out["rgb"]
