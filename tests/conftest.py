@@ -47,3 +47,15 @@ def smooth_weight(h, w, seed=0):
     a = rng.uniform(1, 3, size=3)
     chans = [np.sin(a[0] * 3 * xx + 1) * np.cos(2 * yy), np.cos(a[1] * 2 * xx), yy * a[2]]
     return torch.tensor(np.stack(chans, -1))
+
+
+@pytest.fixture
+def ctrl_c():
+    """Ctrl-C delivered as KeyboardInterrupt during the test, even when pytest was started in the
+    background of a non-interactive shell (which starts it with SIGINT ignored, so that
+    _thread.interrupt_main would do nothing)."""
+    import signal
+
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, old)

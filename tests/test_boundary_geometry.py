@@ -105,9 +105,11 @@ def _interrupted_after(delay, fn):
     return elapsed
 
 
-def test_ctrl_c_stops_a_long_boundary_backward():
+def test_ctrl_c_stops_a_long_boundary_backward(ctrl_c):
     sc = scenes.bunny_wall(64)
     t = torch.zeros(2, 3, dtype=F64, requires_grad=True)
+    # a first backward imports torch modules lazily: let that happen before Ctrl-C can land in it
+    torchigd.render(sc.meshes, sc.cam, {"translation": t}, lights=sc.lights, spp=1).sum().backward()
     img = torchigd.render(sc.meshes, sc.cam, {"translation": t}, lights=sc.lights, spp=1, edge_spp=2e4)
     elapsed = _interrupted_after(0.3, lambda: img.sum().backward())  # the edge samples alone take many seconds
     assert elapsed < 0.3 + 1.0, elapsed
@@ -116,7 +118,7 @@ def test_ctrl_c_stops_a_long_boundary_backward():
     assert torch.isfinite(t.grad).all()
 
 
-def test_ctrl_c_stops_shade_and_its_jvp():
+def test_ctrl_c_stops_shade_and_its_jvp(ctrl_c):
     sc = scenes.bunny_wall(96)
     samples = torchigd.trace(sc.meshes, sc.cam, {}, lights=sc.lights, spp=512)
     elapsed = _interrupted_after(0.3, lambda: [torchigd.shade(samples, {"translation": torch.zeros(2, 3, dtype=F64)})

@@ -194,7 +194,7 @@ def test_embree_objects_released_with_meshes():
 
 # ---- interruption -------------------------------------------------------------
 
-def test_keyboard_interrupt_returns_quickly(sphere):
+def test_keyboard_interrupt_returns_quickly(sphere, ctrl_c):
     import _thread
 
     cam, lights = sphere_view(256)

@@ -276,7 +276,7 @@ def gradient_image(meshes, cam, params, wrt="translation", *, direction, **rende
         direction: required (keyword), a tangent of the same shape as ``params[wrt]`` (e.g. a unit vector
             for one axis; there is no default, so that no sum over components happens by accident).
         render_kwargs: as for render (lights, spp, seed, filter, background, threads, terms,
-            edge_spp, outputs).
+            edge_spp, outputs, sampler).
 
     Returns:
         a tensor shaped like render's image (a dict with ``outputs``), holding the derivative.
