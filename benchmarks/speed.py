@@ -107,6 +107,8 @@ def small_images_table(repeat):
                                for b in range(16)],
         "views": lambda: torchigd.render(mesh, cams8, {}, lights=lights, spp=SPP),
         "views loop": lambda: [torchigd.render(mesh, c, {}, lights=lights, spp=SPP) for c in cams8],
+        "probe 256": bare_embree(mesh, cam256, lights, SPP),
+        "probe 64": bare_embree(mesh, cam64, lights, SPP),
     }, repeat)
     one = t["one"]
     rows = [["one 256² render", f"{one * 1e3:.1f}", "1.00", ""],
@@ -116,7 +118,10 @@ def small_images_table(repeat):
             ["V = 8 cameras at 64², one call", f"{t['views'] * 1e3:.1f}", f"{0.5 * one / t['views']:.2f}",
              f"{t['views loop'] / t['views']:.2f}"],
             ["V = 8 cameras at 64², Python loop", f"{t['views loop'] * 1e3:.1f}", f"{0.5 * one / t['views loop']:.2f}",
-             ""]]
+             ""],
+            ["bare Embree probe: one 256²", f"{t['probe 256'] * 1e3:.1f}", "", ""],
+            ["bare Embree probe: one 64² (its own samples/s vs its 256²: the ceiling)", f"{t['probe 64'] * 1e3:.2f}",
+             f"{t['probe 256'] / (16 * t['probe 64']):.2f}", ""]]
     return markdown_table(["forward, bunny x10, 16 spp", "ms", "samples/s vs one 256²", "speed-up over the loop"],
                           rows)
 

@@ -3,6 +3,7 @@
 // re-traced instead (same seed, same samples, same order, so the result is
 // bit-identical either way). Memory is thus bounded whatever the spp.
 #pragma once
+#include <algorithm>
 #include <cstddef>
 #include <cstdlib>
 #include <memory>
@@ -16,6 +17,57 @@
 namespace tigd {
 
 constexpr size_t kHitBlock = 4096;  // hits per block
+
+// Memory of released caches, handed to the next one. A render keeps tens of
+// MB of hits for its backward; fresh memory from malloc is faulted in page by
+// page on first write, which cost as much as tracing the rays at 64^2 (and a
+// third of a 256^2 forward). At most kRetainedBytes stay allocated between calls.
+class ArenaPool {
+  public:
+    static constexpr size_t kRetainedBytes = size_t{128} << 20;
+
+    // An arena of at least `bytes` (nullptr if malloc fails); `got` is its real size.
+    static void* take(size_t bytes, size_t& got) {
+        {
+            std::lock_guard<std::mutex> lock(mutex());
+            auto& free = arenas();
+            size_t best = free.size();
+            for (size_t i = 0; i < free.size(); ++i)
+                if (free[i].second >= bytes && (best == free.size() || free[i].second < free[best].second)) best = i;
+            if (best < free.size()) {
+                void* p = free[best].first;
+                got = free[best].second;
+                free.erase(free.begin() + static_cast<long>(best));
+                return p;
+            }
+        }
+        got = bytes;
+        return std::malloc(bytes);
+    }
+    // Keeps the arena for reuse while the retained total stays within kRetainedBytes
+    // (dropping the smallest ones first), else frees it.
+    static void give(void* p, size_t bytes) {
+        if (!p) return;
+        std::lock_guard<std::mutex> lock(mutex());
+        auto& free = arenas();
+        free.emplace_back(p, bytes);
+        std::sort(free.begin(), free.end(), [](const auto& a, const auto& b) { return a.second > b.second; });
+        size_t total = 0, keep = 0;
+        for (; keep < free.size() && total + free[keep].second <= kRetainedBytes; ++keep) total += free[keep].second;
+        for (size_t i = keep; i < free.size(); ++i) std::free(free[i].first);
+        free.resize(keep);
+    }
+
+  private:
+    static std::mutex& mutex() {
+        static std::mutex m;
+        return m;
+    }
+    static std::vector<std::pair<void*, size_t>>& arenas() {
+        static auto* v = new std::vector<std::pair<void*, size_t>>();  // never destroyed: no exit-order issues
+        return *v;
+    }
+};
 
 // Append-only hits of one band, in blocks taken from a SampleCache's pool.
 class HitList {
@@ -44,15 +96,20 @@ class HitList {
     size_t last_ = 0;  // hits in the last block
 };
 
+// Returns a cache's arena to the pool.
+struct ArenaRelease {
+    size_t bytes = 0;
+    void operator()(HitRecord* p) const { ArenaPool::give(p, bytes); }
+};
+
 class SampleCache {
   public:
-    // The pool is one allocation of `budget_bytes`; its pages become resident
-    // only as blocks are filled, so an unused budget costs nothing.
+    // The pool is one arena of `budget_bytes` from ArenaPool (pages of a fresh
+    // one become resident only as blocks are filled, so an unused budget costs nothing).
     SampleCache(int bands, size_t budget_bytes)
-        : bands_(bands),
-          kept_(bands, 0),
-          capacity_(budget_bytes / (kHitBlock * sizeof(HitRecord))),
-          pool_(static_cast<HitRecord*>(capacity_ ? std::malloc(capacity_ * kHitBlock * sizeof(HitRecord)) : nullptr)) {
+        : bands_(bands), kept_(bands, 0), capacity_(budget_bytes / (kHitBlock * sizeof(HitRecord))) {
+        if (capacity_) pool_.reset(static_cast<HitRecord*>(ArenaPool::take(capacity_ * kHitBlock * sizeof(HitRecord),
+                                                                           pool_.get_deleter().bytes)));
         if (capacity_ && !pool_) capacity_ = 0;  // no memory: keep nothing, re-trace everything
     }
 
@@ -85,13 +142,10 @@ class SampleCache {
     }
 
   private:
-    struct Free {
-        void operator()(HitRecord* p) const { std::free(p); }
-    };
     std::vector<HitList> bands_;
     std::vector<char> kept_;
     size_t capacity_;  // blocks
-    std::unique_ptr<HitRecord, Free> pool_;
+    std::unique_ptr<HitRecord, ArenaRelease> pool_;
     mutable std::mutex mutex_;
     std::vector<HitRecord*> free_;
     size_t next_ = 0;

@@ -314,7 +314,10 @@ def _forward_impl(call: _Call, keep: bool):
                                                  budget, float32)
         img = torch.from_numpy(img)
     out = img.to(dtype)
-    if not bool(torch.isfinite(out).all()):
+    # numpy, not torch, on image-sized arrays: torch's OpenMP workers spin after each parallel op
+    # and take the cores from the next render's threads (a third of a 64^2 render's time)
+    finite = np.isfinite(img.numpy()).all() if out.dtype == img.dtype else bool(torch.isfinite(out).all())
+    if not finite:
         top = float(img.abs().max())
         raise ValueError(f"params: the image (largest value {top:.3g}) does not fit in {dtype}; use float64 "
                          "params or dimmer lights")
@@ -323,8 +326,16 @@ def _forward_impl(call: _Call, keep: bool):
     return out, ids, torch.tensor(token, dtype=torch.int64)
 
 
+def _as_f64_numpy(t: Tensor) -> np.ndarray:
+    """A C-contiguous float64 copy or view, converted by numpy where it can (see _forward_impl)."""
+    t = t.detach().cpu()
+    if t.dtype in (torch.float32, F64):
+        return np.ascontiguousarray(t.numpy(), dtype=np.float64)
+    return np.ascontiguousarray(t.to(F64).numpy())
+
+
 def _backward_impl(call: _Call, grad: Tensor, token: int, release: bool = True):
-    g = np.ascontiguousarray(grad.detach().to(device="cpu", dtype=F64).numpy())
+    g = _as_f64_numpy(grad)
     if not np.all(np.isfinite(g)):
         raise ValueError("grad_output: the gradient flowing into render contains NaN or Inf")
     looks = call.looks(grads=True)
