@@ -46,19 +46,18 @@ def smooth_bunny(size):
 
 
 class Ours:
-    name = "torchigd"
-
-    def __init__(self, mesh, cam, lights, spp):
-        self.mesh, self.cam, self.lights, self.spp = mesh, cam, lights, spp
+    def __init__(self, mesh, cam, lights, spp, sampler="mirrored"):
+        self.mesh, self.cam, self.lights, self.spp, self.sampler = mesh, cam, lights, spp, sampler
+        self.name = "torchigd" if sampler == "mirrored" else f"torchigd (sampler={sampler})"
 
     def forward(self, seed=0):
         torchigd.render(self.mesh, self.cam, {"translation": torch.zeros(3, dtype=F64)}, lights=self.lights,
-                        spp=self.spp, seed=seed)
+                        spp=self.spp, seed=seed, sampler=self.sampler)
 
     def loss_and_grad(self, seed=0):
         t = torch.zeros(3, dtype=F64, requires_grad=True)
         loss = torchigd.render(self.mesh, self.cam, {"translation": t}, lights=self.lights, spp=self.spp,
-                               seed=seed).square().mean()
+                               seed=seed, sampler=self.sampler).square().mean()
         loss.backward()
         return float(loss.detach()), t.grad.numpy().copy()
 
@@ -119,15 +118,16 @@ MEMORY_SCRIPT = textwrap.dedent("""
     from common import scaled_bunny_scene
     import torchigd
     mesh, cam, lights, _ = scaled_bunny_scene(256)
-    t = torch.zeros(3, requires_grad=True)
-    torchigd.render(mesh, cam, {{"translation": t}}, lights=lights, spp=int(sys.argv[1])).square().mean().backward()
+    spp, batch = int(sys.argv[1]), int(sys.argv[2])
+    t = torch.zeros(batch, 1, 3, requires_grad=True) if batch > 1 else torch.zeros(3, requires_grad=True)
+    torchigd.render(mesh, cam, {{"translation": t}}, lights=lights, spp=spp).square().mean().backward()
     print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
 """)
 
 
-def peak_memory_mb(spp):
-    out = subprocess.run([sys.executable, "-c", MEMORY_SCRIPT.format(here=HERE), str(spp)], capture_output=True,
-                         text=True, check=True)
+def peak_memory_mb(spp, batch=1):
+    out = subprocess.run([sys.executable, "-c", MEMORY_SCRIPT.format(here=HERE), str(spp), str(batch)],
+                         capture_output=True, text=True, check=True)
     return float(out.stdout.strip().splitlines()[-1])
 
 
@@ -234,7 +234,7 @@ def main():
             f"{np.array2string(mi_fd, precision=6)}: the two renderers agree on the true derivative.")
     acc_rows, curves = [], {}
     for spp in spps:
-        systems = [Ours(mesh, cam, lights, spp)]
+        systems = [Ours(mesh, cam, lights, spp), Ours(mesh, cam, lights, spp, "lattice")]
         if why_not is None:
             systems += [Mitsuba(desc, spp, False), Mitsuba(desc, spp, True)]
         times = interleaved_times({s.name: s.loss_and_grad for s in systems}, repeat=3)
@@ -249,14 +249,16 @@ def main():
     say(markdown_table(["system", "spp", "fwd+bwd ms", "relative gradient error (RMS over seeds)"], acc_rows))
 
     # ---- memory ------------------------------------------------------------------
-    mem = [(spp, peak_memory_mb(spp)) for spp in (16, 256, 1024)]
+    mem = [(spp, 1, peak_memory_mb(spp)) for spp in (16, 256, 1024)] + [(16, b, peak_memory_mb(16, b)) for b in (4, 16)]
     say()
     say("## Peak resident memory, torchigd forward+backward at 256x256 (whole process, torch included)")
     say()
-    say(markdown_table(["spp", "peak RSS (MB)"], [[s, f"{m:.0f}"] for s, m in mem]))
+    say(markdown_table(["spp", "batch of poses", "peak RSS (MB)"], [[s, b, f"{m:.0f}"] for s, b, m in mem]))
     say()
     say(f"The kept hits are capped at torchigd.rendering.SAMPLE_CACHE_MB = "
-        f"{torchigd.rendering.SAMPLE_CACHE_MB} MB; beyond it the backward re-traces, so memory stops growing.")
+        f"{torchigd.rendering.SAMPLE_CACHE_MB} MB in total (a batch shares the budget); beyond it the backward "
+        "re-traces, so memory stops growing with spp. A batch shares that cap and adds only per-image "
+        "buffers, nothing per sample.")
 
     with open(os.path.join(HERE, "results.md"), "w") as f:
         f.write("# torchigd vs bare Embree and Mitsuba 3\n\n" + "\n".join(lines) + "\n")
