@@ -91,6 +91,9 @@ def _worker(rank, world, init, method, out):
         t, r = fit(rank, world, method)
         if rank == 0:
             torch.save({"t": t, "r": r}, out)
+        # both ranks done with the group before either tears it down: gloo aborts now and then
+        # ("terminate called without an active exception") when one side destroys it first
+        dist.barrier()
     finally:
         dist.destroy_process_group()
 
@@ -117,6 +120,7 @@ def main():
         dist.init_process_group("gloo")
         t, r = fit(dist.get_rank(), dist.get_world_size(), args.method)
         res = {"t": t, "r": r}
+        dist.barrier()
         dist.destroy_process_group()
     single = fit(0, 1, args.method)
     print(f"{args.method}: distributed t={res['t'].numpy()}, single-process t={single[0].numpy()}, "
