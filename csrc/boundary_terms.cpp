@@ -314,7 +314,7 @@ ShadowGeometry shadow_geometry(const ShadowEdgeSample& q, const SampleContext& c
     if (!(std::fabs(cr) > 0)) return g;
     g.sign = cr > 0 ? 1.0 : -1.0;
     const int R = q.receiver.mesh;
-    const double lt = light_term(kind, g.rec.xw, g.rec.ns_w, lv, s.light_rmin(R)).g;
+    const double lt = light_value(kind, g.rec.xw, g.rec.ns_w, lv, s.light_rmin(R));
     for (int ch = 0; ch < 3; ++ch)
         g.dL[ch] = albedo_of(c, R, ch) * g.rec.base[ch] * p.light_I[3 * q.light + ch] * lt;
     g.ok = lt > 0;

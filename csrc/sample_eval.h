@@ -253,7 +253,8 @@ struct SparseGrad {
 
 // Reverse mode: out += d/dparams of sum_j,c grad_img[j,c] * R_j,c for this
 // sample (grad_img has the render's channels per pixel); texel and vertex
-// colour gradients go to `sparse`.
+// colour gradients go to `sparse`. Callers skip the samples of meshes that
+// Settings::wants_grad rules out before evaluating them (a static wall).
 inline void accumulate_gradient(const SampleEval& e, const HitRecord& r, const SampleContext& c, double weight,
                                 const double* grad_img, ParamSet& out, SparseGrad* sparse) {
     if (!e.valid) return;
@@ -272,7 +273,6 @@ inline void accumulate_gradient(const SampleEval& e, const HitRecord& r, const S
     }
     if (chn.rgb == 0)
         for (int ch = 0; ch < 3; ++ch) out.background[ch] -= A[ch];  // the image is b + sum W (L - b)
-    if (!s.wants_grad(m)) return;  // a static mesh seen by a static camera: nothing else depends on it
     if (total == 0 && ds_du == 0 && ds_dv == 0) {
         bool any = false;
         for (int ch = 0; ch < C; ++ch) any |= A[ch] != 0;

@@ -22,6 +22,8 @@ struct LightTerm {
 
 // `rmin` bounds a point light's distance from below so that a light lying on
 // a surface gives a large but finite value (the 1/d^3 singularity).
+// kDerivatives false: g alone (what the image needs), from the same arithmetic.
+template <bool kDerivatives = true>
 inline LightTerm point_light_term(const Vec3& x, const Vec3& n, const Vec3& light_pos, double rmin) {
     LightTerm t;
     const Vec3 d = light_pos - x;
@@ -32,12 +34,14 @@ inline LightTerm point_light_term(const Vec3& x, const Vec3& n, const Vec3& ligh
         const double ir = 1.0 / std::sqrt(r2);
         const double ir3 = kInvPi * ir * ir * ir;
         t.g = nd * ir3;
+        if (!kDerivatives) return t;
         // dg/dd = n / r^3 - 3 (n.d) d / r^5, and dd/dx = -Id
         t.dg_dx = (3.0 * nd * ir3 * ir * ir) * d + (-ir3) * n;
         t.dg_dn = ir3 * d;
     } else {
         const double ir3 = kInvPi / (rmin * rmin * rmin);
         t.g = nd * ir3;
+        if (!kDerivatives) return t;
         t.dg_dx = (-ir3) * n;
         t.dg_dn = ir3 * d;
     }
@@ -45,6 +49,7 @@ inline LightTerm point_light_term(const Vec3& x, const Vec3& n, const Vec3& ligh
     return t;
 }
 
+template <bool kDerivatives = true>
 inline LightTerm directional_light_term(const Vec3& n, const Vec3& direction) {
     LightTerm t;
     const double len = length(direction);
@@ -53,37 +58,28 @@ inline LightTerm directional_light_term(const Vec3& n, const Vec3& direction) {
     const double c = -dot(n, w);
     if (!(c > 0)) return t;
     t.g = kInvPi * c;
+    if (!kDerivatives) return t;
     t.dg_dn = (-kInvPi) * w;
     t.dg_dvec = (-kInvPi / len) * (n - dot(n, w) * w);  // d(-n.w)/d direction
     return t;
 }
 
-// The geometry term alone (the image does not need its derivatives).
-inline double light_value(LightKind kind, const Vec3& x, const Vec3& n, const Vec3& vec, double rmin) {
-    if (kind == LightKind::Ambient) return 1.0;
-    if (kind == LightKind::Directional) {
-        const double len = length(vec);
-        const double c = len > 0 ? -dot(n, vec) / len : 0.0;
-        return c > 0 ? kInvPi * c : 0.0;
-    }
-    const Vec3 d = vec - x;
-    const double nd = dot(n, d);
-    if (!(nd > 0)) return 0.0;
-    const double r2 = dot(d, d);
-    const double r = r2 > rmin * rmin ? std::sqrt(r2) : rmin;
-    return kInvPi * nd / (r * r * r);
-}
-
+template <bool kDerivatives = true>
 inline LightTerm light_term(LightKind kind, const Vec3& x, const Vec3& n, const Vec3& vec, double rmin) {
     switch (kind) {
-        case LightKind::Point: return point_light_term(x, n, vec, rmin);
-        case LightKind::Directional: return directional_light_term(n, vec);
+        case LightKind::Point: return point_light_term<kDerivatives>(x, n, vec, rmin);
+        case LightKind::Directional: return directional_light_term<kDerivatives>(n, vec);
         default: {
             LightTerm t;
             t.g = 1.0;
             return t;
         }
     }
+}
+
+// The geometry term alone: the image does not need its derivatives.
+inline double light_value(LightKind kind, const Vec3& x, const Vec3& n, const Vec3& vec, double rmin) {
+    return light_term<false>(kind, x, n, vec, rmin).g;
 }
 
 // Where a shadow ray from x goes to reach light l: toward `dir` for t in (0, tfar).
