@@ -295,8 +295,6 @@ PYBIND11_MODULE(_tracer, m) {
         .def_property_readonly("is_planar", [](const MeshBVH& m) { return m.edges().planar; },
                                "all vertices in one plane: cannot occlude or shadow itself");
     m.def("live_bvh_count", &MeshBVH::live_count, "mesh BVHs alive in the process");
-    m.attr("HIT_RECORD_BYTES") = sizeof(HitRecord);
-    m.attr("HIT_BLOCK") = kHitBlock;
     m.def("device_alive", &Device::alive, "whether the shared Embree device exists");
 
     py::class_<Look>(m, "Look")
@@ -422,7 +420,9 @@ PYBIND11_MODULE(_tracer, m) {
         std::shared_ptr<SampleCache> cache;
         run_released([&](const Poll& poll) {
             Integrator integrator(meshes, s, p, a);
-            if (cache_bytes > 0) cache = std::make_shared<SampleCache>(integrator.num_tasks(), cache_bytes);
+            // no more than its hits can fill: small renders then take little memory
+            if (cache_bytes > 0)
+                cache = std::make_shared<SampleCache>(integrator.num_tasks(), std::min(cache_bytes, integrator.max_hit_bytes()));
             integrator.image(poll, cache.get(), out);
             return 0;
         });

@@ -99,6 +99,11 @@ int Integrator::num_tasks() const {
     return static_cast<int>(p_.size()) * (p_.empty() ? 0 : p_[0].num_views) * num_bands();
 }
 
+size_t Integrator::max_hit_bytes() const {
+    const size_t per_task = static_cast<size_t>(kBandRows) * (s_.width + 2 * band_px_) * s_.spp;
+    return static_cast<size_t>(num_tasks()) * ((per_task + kHitBlock - 1) / kHitBlock) * kHitBlock * sizeof(HitRecord);
+}
+
 size_t Integrator::image_values() const {
     return static_cast<size_t>(s_.width) * s_.height * s_.channels.count;
 }

@@ -47,6 +47,8 @@ class Integrator {
 
     int num_bands() const;
     int num_tasks() const;  // batch elements x views x bands
+    // Bytes that all the hits of a render can fill in a SampleCache (whole blocks per task).
+    size_t max_hit_bytes() const;
     size_t image_values() const;  // per batch element and view: H * W * channels
     // The B*V images into `out`; with `keep`, the hits are also offered to it for a later backward.
     void image(const Poll& poll, SampleCache* keep, ImageOut out) const;

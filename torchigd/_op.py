@@ -195,7 +195,7 @@ class _Call:
         for k, v in self._arrays.items():
             if not np.isfinite(v).all():
                 raise ValueError(f"{SOURCE[k]}: contains NaN or Inf")
-            if k in _BOUNDS and v.size and np.abs(v).max() > _BOUNDS[k]:
+            if k in _BOUNDS:
                 _checks.bounded(v, SOURCE[k], _BOUNDS[k])
             if k in _NON_NEGATIVE and (v < 0).any():
                 raise ValueError(f"{SOURCE[k]}: must be non-negative")
@@ -287,17 +287,6 @@ def _image_shape(config: Config, B: int, V: int) -> tuple:
     return (B, V, config.height, config.width, config.channels)
 
 
-def _cache_budget(c: Config, B: int, V: int) -> int:
-    """Bytes a forward may keep for its backward: what its hits can fill (whole blocks per task of 8
-    rows), at most SAMPLE_CACHE_MB; small renders then allocate little."""
-    T = _tracer()
-    band = 2 if c.filter == FILTERS["gaussian"] else 1
-    rows, cols = c.height + 2 * band, c.width + 2 * band
-    per_task = 8 * cols * c.spp
-    blocks = B * V * -(-rows // 8) * -(-per_task // T.HIT_BLOCK)
-    return int(min(SAMPLE_CACHE_MB * 2**20, blocks * T.HIT_BLOCK * T.HIT_RECORD_BYTES))
-
-
 def _forward_impl(call: _Call, keep: bool):
     c = call.config
     dtype = out_dtype(c)
@@ -309,7 +298,7 @@ def _forward_impl(call: _Call, keep: bool):
                            for b in range(call.batch)])
         ids, cache = None, None
     else:
-        budget = _cache_budget(c, call.batch, call.values["cam_R"].shape[1]) if keep else 0
+        budget = SAMPLE_CACHE_MB * 2**20 if keep else 0  # the kernel keeps no more than its hits fill
         img, ids, cache = _tracer().render_image(call.bvhs(), call.settings(False), call.arrays(), call.looks(),
                                                  budget, float32)
         img = torch.from_numpy(img)
@@ -324,6 +313,12 @@ def _forward_impl(call: _Call, keep: bool):
     token = _keep(cache) if cache is not None else 0
     ids = torch.from_numpy(ids) if ids is not None else torch.empty(0, dtype=torch.int32)
     return out, ids, torch.tensor(token, dtype=torch.int64)
+
+
+def _eager_forward(config: Config, seed: int, keep: bool, inputs):
+    """The forward kernel on the flat inputs (TENSORS, then textures and vertex colours per mesh)."""
+    n, M = len(TENSORS), len(config.mesh_ids)
+    return _forward_impl(_Call(config, seed, inputs[:n], inputs[n:n + M], inputs[n + M:]), keep)
 
 
 def _as_f64_numpy(t: Tensor) -> np.ndarray:
@@ -569,9 +564,9 @@ class Estimator(torch.autograd.Function):
 
     @staticmethod
     def forward(config, seed, keep, *inputs):
-        n, M = len(TENSORS), len(config.mesh_ids)
         if not torch.compiler.is_compiling():  # eager: the kernel itself (the custom op is for tracing)
-            return _forward_impl(_Call(config, seed, inputs[:n], inputs[n:n + M], inputs[n + M:]), keep)
+            return _eager_forward(config, seed, keep, inputs)
+        n, M = len(TENSORS), len(config.mesh_ids)
         enc = _encode(config)
         with torch.no_grad():
             return _forward_op(list(inputs[:n]), list(inputs[n:n + M]), list(inputs[n + M:]), seed, keep, *enc)
@@ -634,8 +629,7 @@ def apply(config: Config, seed: int, keep: bool, inputs):
     """((B, V, H, W, C) image, ids, token) = the estimator at ``inputs``."""
     if (not keep and not torch.compiler.is_compiling() and _forward_ad._current_level < 0
             and not any(x.requires_grad or _wrapped(x) for x in inputs)):  # nothing can be differentiated: no node
-        n, M = len(TENSORS), len(config.mesh_ids)
-        return _forward_impl(_Call(config, seed, inputs[:n], inputs[n:n + M], inputs[n + M:]), keep)
+        return _eager_forward(config, seed, keep, inputs)
     if torch.compiler.is_compiling():
         if not any(x.requires_grad for x in inputs):  # nothing to differentiate: the kernel alone
             n, M = len(TENSORS), len(config.mesh_ids)
