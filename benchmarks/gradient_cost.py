@@ -42,6 +42,15 @@ def ellipsoid_scene(size):
     return mesh, cam, [torchigd.PointLight((0.0, 0.0, 4.4), 30.0)], 4.4
 
 
+def named_scene(name, size):
+    """("bunny" or "ellipsoid") -> mesh, camera, lights and the camera's distance to the object."""
+    if name == "bunny":
+        mesh, cam, lights = bunny_scene(size)
+        lo, hi = mesh.bounds()
+        return mesh, cam, lights, 2.2 * float(np.linalg.norm(hi - lo))
+    return ellipsoid_scene(size)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--size", type=int, default=256)
@@ -61,12 +70,7 @@ def main():
 
 
 def run_scene(name, args):
-    if name == "bunny":
-        mesh, cam, lights = bunny_scene(args.size)
-        lo, hi = mesh.bounds()
-        distance = 2.2 * float(np.linalg.norm(hi - lo))
-    else:
-        mesh, cam, lights, distance = ellipsoid_scene(args.size)
+    mesh, cam, lights, distance = named_scene(name, args.size)
     h = 0.5 * distance / cam.fx  # half a pixel of image motion
     w = smooth_weight(args.size)
     up = torch.tensor([0.0, 1.0, 0.0], dtype=F64)

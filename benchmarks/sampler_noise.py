@@ -25,23 +25,15 @@ import torch
 import torchigd
 from torchigd.finite_differences import box3, image_fd, rel_l1, scalar_fd
 
-from common import HERE, bunny_scene, interleaved_times, markdown_table
-from gradient_cost import ellipsoid_scene, smooth_weight
+from common import HERE, interleaved_times, markdown_table
+from gradient_cost import named_scene, smooth_weight
 
 F64 = torch.float64
 SAMPLERS = ("lattice", "mirrored")
 
 
-def scene(name, size):
-    if name == "bunny":
-        mesh, cam, lights = bunny_scene(size)
-        lo, hi = mesh.bounds()
-        return mesh, cam, lights, 2.2 * float(np.linalg.norm(hi - lo))
-    return ellipsoid_scene(size)
-
-
 def run_scene(name, args):
-    mesh, cam, lights, distance = scene(name, args.size)
+    mesh, cam, lights, distance = named_scene(name, args.size)
     h = 0.5 * distance / cam.fx  # half a pixel of image motion
     w = smooth_weight(args.size)
     up = torch.tensor([0.0, 1.0, 0.0], dtype=F64)

@@ -75,29 +75,25 @@ class Mitsuba:
         return self.m.loss_and_grad(seed)
 
 
-RIDGE = dict(vertices=np.array([[0, -1, 0.5], [0, 1, 0.5], [-1, -1, 0], [-1, 1, 0], [1, -1, 0], [1, 1, 0]], float),
-             faces=np.array([[0, 3, 2], [0, 1, 3], [0, 5, 1], [0, 4, 5]]), albedo=(0.8, 0.8, 0.8))
-RIDGE_VIEW = dict(eye=(0.0, 0.0, 4.0), target=(0.0, 0.0, 0.0), fov=30.0, size=64, light=((2.0, 0.5, 3.0), 25.0))
-
-
 def ridge_rows(spp, seeds):
     """Two flat quads meeting in a ridge, flat-shaded in both renderers: each one's gradient of
     mean(img^2) (x and z translation) against finite differences of its own renders at 4 spp x spp.
     Steps of 1/8 px: the loss weights each pixel's derivative by its own value, which jumps at the
     crease, so half-pixel differences (the derivative blurred over a pixel) would be 10 % off."""
     from mitsuba_scene import MitsubaScene
+    from scenes import RIDGE_VIEW as v, ridge
 
-    v = RIDGE_VIEW
-    mesh = torchigd.Mesh(RIDGE["vertices"], RIDGE["faces"], albedo=RIDGE["albedo"])
-    cam = torchigd.Camera.look_at(eye=v["eye"], target=v["target"], fov=v["fov"], width=v["size"], height=v["size"])
-    lights = [torchigd.PointLight(*v["light"])]
+    size = 64
+    sc = ridge(size)
+    (mesh,), cam, lights = sc.meshes, sc.cam, sc.lights
+    as_mitsuba = dict(vertices=mesh.vertices, faces=mesh.faces, albedo=mesh.albedo)
     steps = [s / 4 for s in fd_steps(cam, 4.0)]
     fd, _ = fd_translation_gradient(mesh, cam, lights, 0, steps, 4 * spp, seeds)
     ours = Ours(mesh, cam, lights, spp)
     g = np.mean([ours.loss_and_grad(s)[1] for s in seeds], 0)
-    mi = MitsubaScene([RIDGE], v["eye"], v["target"], v["fov"], v["size"], [v["light"]], 0, spp, spp)
+    mi = MitsubaScene([as_mitsuba], v["eye"], v["target"], v["fov"], size, [v["light"]], 0, spp, spp)
     mg = np.mean([mi.loss_and_grad(s)[1] for s in seeds], 0)
-    mi_fd = MitsubaScene([RIDGE], v["eye"], v["target"], v["fov"], v["size"], [v["light"]], 0, 4 * spp, 0)
+    mi_fd = MitsubaScene([as_mitsuba], v["eye"], v["target"], v["fov"], size, [v["light"]], 0, 4 * spp, 0)
     mfd = np.mean([mi_fd.loss_fd(steps, seed=s) for s in seeds], 0)
     return [[name, f"{a[0]:.4g} / {b[0]:.4g} = {a[0] / b[0]:.2f}", f"{a[2]:.4g} / {b[2]:.4g} = {a[2] / b[2]:.2f}"]
             for name, a, b in (("torchigd (auto)", g, fd), ("Mitsuba 3, face_normals, sppp=spp", mg, mfd))]

@@ -190,6 +190,21 @@ def telephoto(size=64, factor=100.0) -> Scene:
     return sc
 
 
+# The counter-case: two flat quads meeting in a ridge (facing +z), lit from one side. The crease is a
+# brightness jump inside the mesh that moves with it, which the interior term carries and Mitsuba 3's
+# projective term does not (README, "Beside Mitsuba"). In world units; the camera is 4 away.
+RIDGE_VIEW = dict(eye=(0.0, 0.0, 4.0), target=(0.0, 0.0, 0.0), fov=30.0, light=((2.0, 0.5, 3.0), 25.0))
+
+
+def ridge(size=64) -> Scene:
+    v = np.array([[0, -1, 0.5], [0, 1, 0.5], [-1, -1, 0], [-1, 1, 0], [1, -1, 0], [1, 1, 0]], float)
+    f = np.array([[0, 3, 2], [0, 1, 3], [0, 5, 1], [0, 4, 5]])
+    cam = _camera(size, eye=RIDGE_VIEW["eye"], target=RIDGE_VIEW["target"], fov=RIDGE_VIEW["fov"])
+    return Scene("flat ridge (x)", [torchigd.Mesh(v, f, albedo=(0.8, 0.8, 0.8))], cam,
+                 [torchigd.PointLight(*RIDGE_VIEW["light"])], "translation", torch.tensor([1.0, 0.0, 0.0], dtype=F64),
+                 0.5 * _pixel(cam, RIDGE_VIEW["eye"][2]))
+
+
 def unwelded(mesh: torchigd.Mesh) -> torchigd.Mesh:
     """The same surface with every face on its own three vertices (how STL and flat-shaded glTF store it)."""
     return torchigd.Mesh(mesh.vertices[mesh.faces].reshape(-1, 3), np.arange(3 * len(mesh.faces)).reshape(-1, 3),

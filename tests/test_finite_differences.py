@@ -1,6 +1,9 @@
 """The interior gradients against finite differences of independent renders
 (the true image derivative), on black backgrounds where the interior term is
 the whole derivative (METHOD.md section 4)."""
+import os
+import sys
+
 import numpy as np
 import pytest
 import torch
@@ -8,6 +11,9 @@ import torch
 import torchigd
 
 from conftest import bunny_view, smooth_weight, sphere_view
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "examples"))
+import scenes  # noqa: E402
 from torchigd.finite_differences import F64, agree, box3, image_fd, pixel_world_size, rel_l1, scalar_fd, scalar_grad
 
 AXES = {"x (across)": [1.0, 0, 0], "y (across)": [0, 1.0, 0], "z (toward camera)": [0, 0, 1.0]}
@@ -81,12 +87,9 @@ def test_flat_ridge_crease_moves_with_the_mesh():
     mesh (no silhouette, no occlusion) that moves with it. The interior term carries it (the filter
     moves with the samples on both sides); Mitsuba 3's projective term samples only silhouettes and
     gets such scenes wrong with flat normals (README, "Beside Mitsuba")."""
-    v = np.array([[0, -1, 0.5], [0, 1, 0.5], [-1, -1, 0], [-1, 1, 0], [1, -1, 0], [1, 1, 0]], float)
-    f = np.array([[0, 3, 2], [0, 1, 3], [0, 5, 1], [0, 4, 5]])  # facing the camera (+z)
-    ridge = torchigd.Mesh(v, f)
     size = 48
-    cam = torchigd.Camera.look_at(eye=(0, 0, 4), target=(0, 0, 0), fov=30, width=size, height=size)
-    lights = [torchigd.PointLight((2.0, 0.5, 3.0), 25.0)]
+    sc = scenes.ridge(size)
+    (ridge,), cam, lights = sc.meshes, sc.cam, sc.lights
     img = torchigd.render(ridge, cam, {}, lights=lights, spp=16).numpy()
     row = img[size // 2, :, 0]
     assert row[size // 2 + 4] > 1.5 * row[size // 2 - 4] > 0  # the lit face is brighter: a crease jump
@@ -96,7 +99,7 @@ def test_flat_ridge_crease_moves_with_the_mesh():
     for d in ([1.0, 0, 0], [0.0, 0.0, 1.0]):
         d = torch.tensor(d, dtype=F64)
         grads = scalar_grad(ridge, cam, lights, "translation", d, w, spp=32, seeds=range(4))
-        fds = scalar_fd(ridge, cam, lights, "translation", d, 0.5 * pixel_world_size(cam, 4.0), w, spp=128,
+        fds = scalar_fd(ridge, cam, lights, "translation", d, sc.step, w, spp=128,
                         seeds=range(100, 103))
         ok, diff, se = agree(grads, fds)
         print(f"ridge {d.tolist()}: {grads.mean():.4f} +- {grads.std() / 2:.4f}, FD {fds.mean():.4f}")
