@@ -138,6 +138,10 @@ double image_point(const Candidate& c, double local, double& u, double& v) {
 // boundary: keep the first of each group. `w` holds the world end points.
 void drop_coincident(std::vector<Candidate>& cands, const std::vector<std::array<Vec3, 2>>& w) {
     const size_t n = cands.size();
+    // only edges of two different meshes can coincide (each mesh's own are merged by welding)
+    bool several = false;
+    for (size_t i = 1; i < n && !several; ++i) several = cands[i].mesh != cands[0].mesh;
+    if (!several) return;
     std::vector<size_t> order(n);
     std::iota(order.begin(), order.end(), 0);
     auto key = [&](size_t i) { return std::min(w[i][0].x, w[i][1].x); };
@@ -371,9 +375,16 @@ BoundaryTerms::BoundaryTerms(const TopLevel& top, const SampleContext& context, 
       intersection_(new EdgePlan) {
     for (int l = 0; l < p_.num_lights; ++l) shadow_.emplace_back(new EdgePlan);
     if (s_.edge_spp <= 0) return;
-    if (s_.primary_edges) plan_primary();
-    if (!s_.intersection_pairs.empty()) plan_intersections();
-    if (s_.shadow_edges && s_.channels.rgb == 0) plan_shadows();
+    // the plans are independent (camera contours, intersection curves, light contours): one thread each
+    std::vector<void (BoundaryTerms::*)()> plans;
+    if (s_.primary_edges) plans.push_back(&BoundaryTerms::plan_primary);
+    if (!s_.intersection_pairs.empty()) plans.push_back(&BoundaryTerms::plan_intersections);
+    if (s_.shadow_edges && s_.channels.rgb == 0) plans.push_back(&BoundaryTerms::plan_shadows);
+    if (plans.size() == 1) {
+        (this->*plans[0])();
+    } else {
+        parallel_for(static_cast<int>(plans.size()), s_.threads, [&](int i) { (this->*plans[i])(); }, poll_);
+    }
 }
 
 BoundaryTerms::~BoundaryTerms() = default;
@@ -384,10 +395,12 @@ void BoundaryTerms::plan_primary() {
     for (int m = 0; m < top_.num_meshes(); ++m) {
         if (!Settings::selected(s_.primary_meshes, m)) continue;
         const MeshEdges& E = top_.mesh(m).edges();
-        const Vec3 eye = to_rest(s_, p_, m, c_.tc);
+        const Vec3 eye_c = to_rest(s_, p_, m, c_.tc) - E.centre;
         for (int64_t e = 0; e < E.size_edges(); ++e) {
+            int inside;
+            if (!is_contour_from_point(E, e, eye_c, inside)) continue;
             Candidate c;
-            if (!is_contour_from_point(E, e, eye, c.inside)) continue;
+            c.inside = inside;
             c.mesh = m;
             c.edge = e;
             c.a = E.end(e, 0);
@@ -537,11 +550,14 @@ void BoundaryTerms::plan_shadows() {
             const MeshEdges& E = top.mesh(m).edges();
             const Mat3 R = p_.mesh_R(m);
             const Vec3 eye = to_rest(s_, p_, m, lv), along = mul_t(R, lv);  // the light in the rest frame
+            const Vec3 eye_c = eye - E.centre;
             for (int64_t e = 0; e < E.size_edges(); ++e) {
-                Candidate c;
-                const bool contour = kind == LightKind::Point ? is_contour_from_point(E, e, eye, c.inside)
-                                                              : is_contour_from_direction(E, e, along, c.inside);
+                int inside;
+                const bool contour = kind == LightKind::Point ? is_contour_from_point(E, e, eye_c, inside)
+                                                              : is_contour_from_direction(E, e, along, inside);
                 if (!contour) continue;
+                Candidate c;
+                c.inside = inside;
                 c.mesh = m;
                 c.light = l;
                 c.edge = e;

@@ -131,6 +131,7 @@ MeshEdges build_mesh_edges(const std::vector<double>& vertices, const std::vecto
         for (int k = 0; k < 3; ++k) { lo[k] = std::min(lo[k], p[k]); hi[k] = std::max(hi[k], p[k]); }
     const Vec3 centre = 0.5 * (lo + hi);
     out.size = out.point.empty() ? 0.0 : length(hi - lo);
+    out.centre = out.point.empty() ? Vec3{} : centre;
 
     // welded triangles, each geometric triangle once
     const size_t nf = faces.size() / 3;
@@ -208,6 +209,14 @@ MeshEdges build_mesh_edges(const std::vector<double>& vertices, const std::vecto
         }
         i = j;
     }
+    out.planes.resize(out.vertex.size() / 2);
+    for (int64_t e = 0; e < out.size_edges(); ++e) {
+        const Vec3 a = out.end(e, 0), ab = out.end(e, 1) - a;
+        for (int k = 0; k < 2; ++k) {
+            out.planes[e].n[k] = cross(ab, out.opposite_point(e, k) - a);
+            out.planes[e].offset[k] = dot(out.planes[e].n[k], a - centre);
+        }
+    }
     int64_t count = 0;
     for (size_t t = 0; t < tris.size(); ++t) count += components.find(static_cast<int64_t>(t)) == static_cast<int64_t>(t);
     if (!closed || count != 1) return out;  // open, non-manifold or in pieces: can hide itself
@@ -259,28 +268,6 @@ MeshEdges build_mesh_edges(const std::vector<double>& vertices, const std::vecto
     }
     out.convex = true;
     return out;
-}
-
-namespace {
-// Sides of the edge's two opposite vertices with respect to a plane through
-// the edge with normal m: a contour when they agree.
-bool contour_from_normal(const MeshEdges& E, int64_t e, const Vec3& m, int& inside) {
-    inside = 0;
-    if (E.face[2 * e + 1] == MeshEdges::kNone) return true;
-    const Vec3 a = E.end(e, 0);
-    const double s0 = dot(m, E.opposite_point(e, 0) - a), s1 = dot(m, E.opposite_point(e, 1) - a);
-    inside = std::fabs(s0) >= std::fabs(s1) ? 0 : 1;
-    return s0 * s1 >= 0 && (s0 != 0 || s1 != 0);
-}
-}  // namespace
-
-bool is_contour_from_point(const MeshEdges& E, int64_t e, const Vec3& eye, int& inside) {
-    const Vec3 a = E.end(e, 0), b = E.end(e, 1);
-    return contour_from_normal(E, e, cross(a - eye, b - a), inside);
-}
-
-bool is_contour_from_direction(const MeshEdges& E, int64_t e, const Vec3& direction, int& inside) {
-    return contour_from_normal(E, e, cross(direction, E.end(e, 1) - E.end(e, 0)), inside);
 }
 
 }  // namespace tigd

@@ -6,6 +6,7 @@
 // boundary terms sample its edges and the scene analysis (terms="auto")
 // reads its flags, so the two cannot disagree.
 #pragma once
+#include <cmath>
 #include <cstdint>
 #include <vector>
 
@@ -29,6 +30,17 @@ struct MeshEdges {
     bool convex = false;             // closed, connected, orientable and locally convex everywhere
     bool planar = false;             // every vertex in one plane
     double size = 0;                 // bounding-box diagonal (rest frame)
+    Vec3 centre;                     // bounding-box centre (rest frame)
+    // Per edge, its two faces' planes as seen along the edge: n_k = (b - a) x
+    // (opposite_k - a) and offset_k = n_k . (a - centre). The side of the
+    // plane through an eye and the edge on which opposite vertex k lies is then
+    // offset_k - n_k . (eye - centre): two dot products per edge and eye in
+    // one contiguous stream, instead of four gathered points and a cross product.
+    struct FacePlanes {
+        Vec3 n[2];
+        double offset[2];
+    };
+    std::vector<FacePlanes> planes;
     int64_t size_edges() const { return static_cast<int64_t>(vertex.size() / 2); }
     Vec3 end(int64_t e, int k) const { return point[vertex[2 * e + k]]; }
     Vec3 opposite_point(int64_t e, int k) const { return point[opposite[2 * e + k]]; }
@@ -42,8 +54,21 @@ MeshEdges build_mesh_edges(const std::vector<double>& vertices, const std::vecto
 // edge (or it is an open boundary). Independent of winding. `inside` gets
 // the index k (0 or 1) of the face whose opposite vertex lies farthest from
 // that plane: it tells on which side of the edge the surface is.
-bool is_contour_from_point(const MeshEdges& E, int64_t e, const Vec3& eye, int& inside);
+// `eye_c` is the eye minus E.centre (see MeshEdges::planes).
+inline bool contour_from_sides(const MeshEdges& E, int64_t e, double s0, double s1, int& inside) {
+    inside = 0;
+    if (E.face[2 * e + 1] == MeshEdges::kNone) return true;
+    inside = std::fabs(s0) >= std::fabs(s1) ? 0 : 1;
+    return s0 * s1 >= 0 && (s0 != 0 || s1 != 0);
+}
+inline bool is_contour_from_point(const MeshEdges& E, int64_t e, const Vec3& eye_c, int& inside) {
+    const MeshEdges::FacePlanes& f = E.planes[e];
+    return contour_from_sides(E, e, f.offset[0] - dot(f.n[0], eye_c), f.offset[1] - dot(f.n[1], eye_c), inside);
+}
 // The same seen from infinitely far along `direction` (a directional light).
-bool is_contour_from_direction(const MeshEdges& E, int64_t e, const Vec3& direction, int& inside);
+inline bool is_contour_from_direction(const MeshEdges& E, int64_t e, const Vec3& direction, int& inside) {
+    const MeshEdges::FacePlanes& f = E.planes[e];
+    return contour_from_sides(E, e, dot(f.n[0], direction), dot(f.n[1], direction), inside);
+}
 
 }  // namespace tigd

@@ -170,7 +170,8 @@ def _tracer():
 class _Call:
     """One kernel call: the meshes, settings and arrays the C++ code takes."""
 
-    def __init__(self, config: Config, seed: int, tensors, textures, vcolors, needs=None, moving=None):
+    def __init__(self, config: Config, seed: int, tensors, textures, vcolors, needs=None, moving=None,
+                 check=True):
         from .scene import mesh_by_uid
 
         # the kernels only ever see plain tensors at first order; a tensor still wrapped by
@@ -188,7 +189,8 @@ class _Call:
         self.needs = needs  # per input (TENSORS, textures, vcolors): whether its gradient is wanted
         self.moving = moving  # resolved keys differentiated (the boundary terms' decision)
         self._arrays = {k: v.numpy() for k, v in self.values.items()}
-        self._check()
+        if check:  # the backward and jvp take the forward's saved tensors, checked when it ran
+            self._check()
 
     def _check(self):
         """Values are checked here, once, where they are concrete (also under torch.compile and vmap)."""
@@ -347,12 +349,13 @@ def _backward_impl(call: _Call, grad: Tensor, token: int, release: bool = True):
             _release(token)
     limit = torch.finfo(out_dtype(call.config)).max
     out = []
-    for k in TENSORS:
-        v = torch.from_numpy(grads[k])
-        if v.numel() and (not bool(torch.isfinite(v).all()) or float(v.abs().max()) > limit):
-            raise ValueError(f"{SOURCE[k]}: its gradient (largest |value| {float(v.abs().max()):.3g}) overflows "
+    for i, k in enumerate(TENSORS):
+        v = grads[k]
+        wanted = call.needs is None or call.needs[i]
+        if wanted and v.size and not (np.isfinite(v).all() and np.abs(v).max() <= limit):
+            raise ValueError(f"{SOURCE[k]}: its gradient (largest |value| {float(np.abs(v).max()):.3g}) overflows "
                              f"{call.config.out_dtype}; use float64 params or a smaller loss scale")
-        out.append(v)
+        out.append(torch.from_numpy(v))
     for kind, arrays in enumerate((call.textures, call.vcolors)):
         for m, mesh in enumerate(call.meshes):
             a = agrads[m][kind]
@@ -420,7 +423,7 @@ def _backward_op(grad: Tensor, token: Tensor, tensors: list[Tensor], textures: l
                  seed: int, mesh_ids: list[int], light_kinds: list[int], ints: list[int], floats: list[float],
                  strings: str, mesh_grad: list[bool], needs: list[bool]) -> list[Tensor]:
     config = _decode(mesh_ids, light_kinds, ints, floats, strings, mesh_grad)
-    call = _Call(config, seed, tensors, textures, vcolors, needs=needs)
+    call = _Call(config, seed, tensors, textures, vcolors, needs=needs, check=False)
     return _backward_impl(call, grad, int(token))
 
 
@@ -450,11 +453,11 @@ def _(info, in_dims, grad, token, tensors, textures, vcolors, seed, mesh_ids, li
     K = info.batch_size
     if _scene_vmapped(in_dims[2], in_dims[3:5]):
         folded = [_fold(t, d, K) for t, d in zip(tensors, in_dims[2])]
-        call = _Call(config, seed, folded, textures, vcolors, needs=needs)
+        call = _Call(config, seed, folded, textures, vcolors, needs=needs, check=False)
         out = _backward_impl(call, _fold(grad, in_dims[0], K), int(token))
         return [g.reshape((K, -1) + g.shape[1:]) if i < len(TENSORS) else g for i, g in enumerate(out)], \
             [0] * len(TENSORS) + [None] * (len(out) - len(TENSORS))
-    call = _Call(config, seed, tensors, textures, vcolors, needs=needs)
+    call = _Call(config, seed, tensors, textures, vcolors, needs=needs, check=False)
     g = grad.movedim(in_dims[0], 0)
     parts = [_backward_impl(call, g[k], int(token), release=False) for k in range(g.shape[0])]
     _release(int(token))
@@ -466,7 +469,7 @@ def _jvp_op(token: Tensor, tensors: list[Tensor], textures: list[Tensor], vcolor
             tangents: list[Tensor], seed: int, mesh_ids: list[int], light_kinds: list[int], ints: list[int],
             floats: list[float], strings: str, mesh_grad: list[bool], moving: list[bool]) -> Tensor:
     config = _decode(mesh_ids, light_kinds, ints, floats, strings, mesh_grad)
-    call = _Call(config, seed, tensors, textures, vcolors, needs=moving)
+    call = _Call(config, seed, tensors, textures, vcolors, needs=moving, check=False)
     return _jvp_impl(call, int(token), tangents, 1)[0]
 
 
@@ -486,11 +489,11 @@ def _(info, in_dims, token, tensors, textures, vcolors, tangents, seed, mesh_ids
     K = info.batch_size
     if _scene_vmapped(in_dims[1], in_dims[2:4]):
         folded = [_fold(t, d, K) for t, d in zip(tensors, in_dims[1])]
-        call = _Call(config, seed, folded, textures, vcolors, needs=moving)
+        call = _Call(config, seed, folded, textures, vcolors, needs=moving, check=False)
         ts = [_fold(t, d, K) if i < len(TENSORS) else t for i, (t, d) in enumerate(zip(tangents, in_dims[4]))]
         img = _jvp_impl(call, int(token), ts, 1)[0]
         return img.reshape((K, -1) + img.shape[1:]), 0
-    call = _Call(config, seed, tensors, textures, vcolors, needs=moving)
+    call = _Call(config, seed, tensors, textures, vcolors, needs=moving, check=False)
     ts = [(t.movedim(d, 0) if d is not None else t.expand((K,) + t.shape)) for t, d in zip(tangents, in_dims[4])]
     return _jvp_impl(call, int(token), ts, K), 0
 
@@ -551,6 +554,8 @@ def _no_second_order():
 def _guard(grads, anchors):
     if torch.compiler.is_compiling():  # a compiled backward is not differentiable again anyway (torch says so)
         return grads
+    if not torch.is_grad_enabled():  # a backward without create_graph: nothing can differentiate these
+        return grads
     anchors = [a for a in anchors if isinstance(a, Tensor) and a.numel()]
     return [None if g is None else _NoSecondOrder.apply(g, *anchors) for g in grads]
 
@@ -587,9 +592,13 @@ class Estimator(torch.autograd.Function):
         config = ctx.config
         n, M = len(TENSORS), len(config.mesh_ids)
         needs = list(ctx.needs_input_grad[3:])
-        with torch.no_grad():
-            grads = _backward_op(grad_image.contiguous(), token, tensors[:n], tensors[n:n + M], tensors[n + M:],
-                                 ctx.seed, *_encode(config), needs)
+        if torch.compiler.is_compiling() or any(_wrapped(x) for x in (grad_image, *tensors)):  # traced, or jacrev
+            with torch.no_grad():
+                grads = _backward_op(grad_image.contiguous(), token, tensors[:n], tensors[n:n + M], tensors[n + M:],
+                                     ctx.seed, *_encode(config), needs)
+        else:  # eager: the kernel itself, as in forward
+            call = _Call(config, ctx.seed, tensors[:n], tensors[n:n + M], tensors[n + M:], needs=needs, check=False)
+            grads = _backward_impl(call, grad_image, int(token))
         grads = [g.to(t.dtype) if need else None for g, t, need in zip(grads, tensors, needs)]
         return (None, None, None, *_guard(grads, tensors))
 

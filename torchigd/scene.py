@@ -223,6 +223,15 @@ class Mesh:
         """Rest-frame bounding box (min, max)."""
         return self._bounds
 
+    def box_corners(self) -> np.ndarray:
+        """(8, 3) corners of the rest-frame bounding box (read-only)."""
+        if getattr(self, "_box", None) is None:
+            lo, hi = self._bounds
+            c = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+            c.flags.writeable = False
+            self._box = c
+        return self._box
+
     def plane(self):
         """(point, unit normal) of the rest-frame plane holding every vertex, or None if the mesh is not planar."""
         if self._plane is False:  # not computed yet (the scene analysis asks on every render)

@@ -58,9 +58,7 @@ def _placed(meshes, R, t):
     world bounding-box corners, and for a planar mesh its world plane (point, normal)."""
     out = []
     for m, Rm, tm in zip(meshes, R, t):
-        lo, hi = m.bounds()
-        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-        world = (corners - m.pivot) @ Rm.T + m.pivot + tm
+        world = (m.box_corners() - m.pivot) @ Rm.T + m.pivot + tm
         centre = world.mean(axis=0)
         plane = m.plane()
         if plane is not None:
@@ -148,10 +146,10 @@ def choose(terms, meshes, lights, cameras, R, t, moving, rgb=True) -> TermChoice
         rgb: whether rgb is among the outputs (only it has shadows).
     """
     M = len(meshes)
-    casting = [(i, kind, vec) for i, kind, vec in lights if kind in (0, 1)]
-    placements = [_placed(meshes, Rb, tb) for Rb, tb in zip(R, t)]
     if terms == "interior":
         return TermChoice(False, False, ["terms='interior': boundary terms switched off"])
+    casting = [(i, kind, vec) for i, kind, vec in lights if kind in (0, 1)]
+    placements = [_placed(meshes, Rb, tb) for Rb, tb in zip(R, t)]
     if terms in ("all", "primary", "shadow"):
         shadow = terms != "primary" and bool(casting) and rgb
         crossing = [] if terms == "shadow" else sorted({(i, j) for placed in placements for i in range(M)
