@@ -133,3 +133,31 @@ def test_ctrl_c_stops_shade_and_its_jvp(ctrl_c):
                 torchigd.shade(samples, {"translation": t})
     elapsed = _interrupted_after(0.3, jvps)
     assert elapsed < 0.3 + 1.0, elapsed
+
+
+def _contour_count(mesh, eye):
+    """Contour generators seen from `eye`, by the textbook test on trimesh's face adjacency:
+    the opposite vertices c, d of edge (a, b) lie on one side of the plane through eye, a, b."""
+    import trimesh
+
+    tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=True)
+    a, b = (tm.vertices[tm.face_adjacency_edges[:, k]] for k in range(2))
+    c, d = (tm.vertices[tm.face_adjacency_unshared[:, k]] for k in range(2))
+    m = np.cross(a - eye, b - a)
+    s0, s1 = np.einsum("ij,ij->i", m, c - a), np.einsum("ij,ij->i", m, d - a)
+    return int(np.count_nonzero((s0 * s1 >= 0) & ((s0 != 0) | (s1 != 0))))
+
+
+def test_contour_edges_match_the_textbook_test():
+    """The kernel tests contours on each edge's precomputed face planes; the edges it finds,
+    seen from the camera and from a point light, are those of the cross-product test."""
+    bunny = torchigd.Mesh.load(os.path.join(os.path.dirname(__file__), "..", "examples", "data", "bunny.obj"))
+    centre = bunny.vertices.mean(axis=0)
+    size = float(np.linalg.norm(np.ptp(bunny.vertices, axis=0)))
+    eye, light = centre + size * np.array([0.3, 0.4, 2.5]), centre + size * np.array([-1.5, 2.0, 0.7])
+    cam = torchigd.Camera.look_at(eye, centre, fov=60, width=32, height=32)  # the whole mesh in view
+    e = torchigd.explain(bunny, cam, {"translation": torch.zeros(3)}, lights=torchigd.PointLight(light, 1.0),
+                         terms="all")
+    assert bunny.bvh.num_open_edges == 0
+    assert e.edges["primary_edges"] == _contour_count(bunny, eye) > 100
+    assert e.edges["shadow_edges"] == _contour_count(bunny, light) > 100
