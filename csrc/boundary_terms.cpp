@@ -35,6 +35,12 @@ constexpr int64_t kMaxSamples = int64_t{1} << 24;
 // edge_spp): a third or less of them reach a receiver visible from the camera,
 // and the shadow term is often the larger one (tests/test_boundary_terms.py).
 constexpr double kShadowOversampling = 4.0;
+// Shadow samples go mostly where they can count: each light contour edge is
+// tried once at its midpoint (does the shadow boundary there fall on a receiver
+// the camera sees?), and an edge whose midpoint does not gets this fraction of
+// its share. Every edge keeps a positive density (samples are weighted by it),
+// so the estimate stays unbiased; only its noise moves between edges.
+constexpr double kShadowPilotFloor = 0.25;
 constexpr int64_t kBatch = int64_t{1} << 16;  // samples traced, used and dropped at a time: memory stays bounded
 constexpr int kChunk = 256;
 constexpr uint64_t kPrimaryStream = 0x9C6E8F1D2A3B4C5Dull, kShadowStream = 0x1F2E3D4C5B6A7988ull,
@@ -199,6 +205,7 @@ struct EdgePlan {
     std::vector<IntersectionSegment> segments;  // intersection term: what cands[i].edge refers to
     Strata strata;
     double weight = 0;  // primary and intersections: image arc length per sample
+    double samples = 0;  // shadows: how many samples, before guide_shadows stratifies
     uint64_t key = 0;
     void stratify(std::vector<Candidate>&& c, double samples, uint64_t stream_key) {
         strata = Strata(c, samples);
@@ -385,6 +392,7 @@ BoundaryTerms::BoundaryTerms(const TopLevel& top, const SampleContext& context, 
     } else {
         parallel_for(static_cast<int>(plans.size()), s_.threads, [&](int i) { (this->*plans[i])(); }, poll_);
     }
+    if (s_.shadow_edges && s_.channels.rgb == 0) guide_shadows();
 }
 
 BoundaryTerms::~BoundaryTerms() = default;
@@ -580,19 +588,52 @@ void BoundaryTerms::plan_shadows() {
             }
         }
         drop_coincident(cands, ends);
-        shadow_[l]->stratify(std::move(cands), kShadowOversampling * s_.edge_spp * budget,
-                             mix64(s_.seed ^ kShadowStream ^ mix64(static_cast<uint64_t>(l))));
+        shadow_[l]->cands = std::move(cands);  // stratified by guide_shadows
+        shadow_[l]->samples = kShadowOversampling * s_.edge_spp * budget;
+    }
+}
+
+void BoundaryTerms::guide_shadows() {
+    for (int l = 0; l < static_cast<int>(shadow_.size()); ++l) {
+        EdgePlan& plan = *shadow_[l];
+        const int64_t n = static_cast<int64_t>(plan.cands.size());
+        std::vector<char> counts(n, 0);
+        parallel_for(
+            static_cast<int>((n + kChunk - 1) / kChunk), s_.threads,
+            [&](int chunk) {
+                const int64_t end = std::min<int64_t>(n, static_cast<int64_t>(chunk + 1) * kChunk);
+                for (int64_t i = static_cast<int64_t>(chunk) * kChunk; i < end; ++i) {
+                    ShadowEdgeSample probe;
+                    counts[i] = shadow_sample(l, static_cast<size_t>(i), 0.5, probe);
+                }
+            },
+            poll_);
+        std::vector<Candidate> cands = std::move(plan.cands);
+        double before = 0, after = 0;
+        for (int64_t i = 0; i < n; ++i) {
+            before += cands[i].weight;
+            if (!counts[i]) cands[i].weight *= kShadowPilotFloor;
+            after += cands[i].weight;
+        }
+        // the same samples per unit of weight as without the pilot: edges that count keep their share
+        plan.stratify(std::move(cands), before > 0 ? plan.samples * (after / before) : 0.0,
+                      mix64(s_.seed ^ kShadowStream ^ mix64(static_cast<uint64_t>(l))));
     }
 }
 
 bool BoundaryTerms::make_shadow(int light, int64_t k, ShadowEdgeSample& out) const {
-    const TopLevel& top = top_;
-    const Vec3& tc = c_.tc;
     const EdgePlan& plan = *shadow_[light];
     const Strata& strata = plan.strata;
-    const int64_t n = strata.count;
     double lam;
-    const Candidate& c = plan.cands[strata.locate(k, plan.key, lam)];
+    const size_t i = strata.locate(k, plan.key, lam);
+    out.weight = strata.total / (static_cast<double>(strata.count) * plan.cands[i].weight);
+    return shadow_sample(light, i, lam, out);
+}
+
+bool BoundaryTerms::shadow_sample(int light, size_t cand, double lam, ShadowEdgeSample& out) const {
+    const Candidate& c = shadow_[light]->cands[cand];
+    const TopLevel& top = top_;
+    const Vec3& tc = c_.tc;
     const MeshEdges& E = top.mesh(c.mesh).edges();
     const LightKind kind = s_.light_kind[light];
     const Vec3 lv = p_.light_v(light);
@@ -601,7 +642,6 @@ bool BoundaryTerms::make_shadow(int light, int64_t k, ShadowEdgeSample& out) con
     out.e_rest = c.a + lam * (c.b - c.a);
     out.edge_rest = c.b - c.a;
     out.inward_rest = E.opposite_point(c.edge, c.inside) - out.e_rest;
-    out.weight = strata.total / (static_cast<double>(n) * c.weight);
     const SkipFaces own = edge_faces(E, c.mesh, c.edge);
     const double feature = length(out.edge_rest);
     const Vec3 ew = to_world(s_, p_, c.mesh, out.e_rest);

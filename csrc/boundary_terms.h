@@ -77,9 +77,12 @@ class BoundaryTerms {
     void plan_primary();
     void plan_intersections();
     void plan_shadows();
+    void guide_shadows();  // a pilot per light contour edge sets its share of the shadow samples
     bool make_primary(int64_t k, PrimaryEdgeSample& out) const;  // false: sample k contributes nothing
     bool make_intersection(int64_t k, IntersectionSample& out) const;
     bool make_shadow(int light, int64_t k, ShadowEdgeSample& out) const;
+    // the shadow sample at lam along candidate edge `cand` (out.weight is left to the caller)
+    bool shadow_sample(int light, size_t cand, double lam, ShadowEdgeSample& out) const;
     template <class Consume>
     void for_each_primary(Consume&& consume) const;
     template <class Consume>

@@ -164,6 +164,19 @@ def test_auto_samples_only_the_edges_of_meshes_that_can_hide_or_shadow_something
     assert auto.edges["shadow_samples"] < every.edges["shadow_samples"]
 
 
+def test_shadow_samples_go_where_a_shadow_boundary_is_seen():
+    """Each light contour edge is tried at its midpoint; edges whose shadow boundary is not seen
+    there get a quarter of their share. Before this, under a third of the samples counted; the
+    estimate stays unbiased (the FD tests above) because every edge keeps a positive share."""
+    sc = scenes.bunny_wall(64)
+    e = torchigd.explain(sc.meshes, sc.cam, {"translation": torch.zeros(2, 3)}, lights=sc.lights, wrt="translation").edges
+    assert e["shadow_kept"] > 0.5 * e["shadow_samples"], e
+    # a bunny alone: most of its shadow edges cast onto nothing, and they get few samples
+    alone = torchigd.explain(sc.meshes[0], sc.cam, {"translation": torch.zeros(3)}, lights=sc.lights,
+                             terms="shadow").edges
+    assert alone["shadow_kept"] > 0.1 * alone["shadow_samples"], alone  # 4 % without the pilots
+
+
 def test_auto_skips_shadows_of_meshes_that_cannot_reach_one_another():
     a, b = scenes.sphere(0.2, centre=(-1.0, 0, 0)), scenes.sphere(0.2, centre=(1.0, 0, 0))
     cam = scenes._camera(32, eye=(0, 0, 4))
