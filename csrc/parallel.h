@@ -10,6 +10,7 @@
 #include <exception>
 #include <functional>
 #include <mutex>
+#include <pthread.h>
 #include <stdexcept>
 #include <thread>
 #include <utility>
@@ -93,10 +94,9 @@ inline int resolve_threads(int requested) {
     return std::max(1u, std::thread::hardware_concurrency());
 }
 
-inline void parallel_for(int n, int threads, const std::function<void(int)>& task, const Poll& poll) {
-    if (n <= 0) return;
-    poll.check();
-    threads = std::min(resolve_threads(threads), n);
+// Threads started for this call alone: when the pool is busy (another Python thread is
+// rendering, or a task itself runs parallel_for) or cannot be started.
+inline void parallel_for_spawned(int n, int threads, const std::function<void(int)>& task, const Poll& poll) {
     std::atomic<int> next{0};
     std::atomic<bool> stop{false};
     std::exception_ptr error;
@@ -144,6 +144,119 @@ inline void parallel_for(int n, int threads, const std::function<void(int)>& tas
     for (auto& t : pool) t.join();
     if (error) std::rethrow_exception(error);
     if (cancelled) poll.check();
+}
+
+// Worker threads kept from one call to the next: starting and joining threads
+// costs 20-80 us per call here, a tenth of a small render's backward, which
+// runs several parallel loops. One loop runs on the pool at a time. The pool
+// is never destroyed (its threads wait until the process exits) and a forked
+// child, which inherits none of its threads, starts a new one.
+class WorkerPool {
+  public:
+    // The process's pool, or nullptr when its threads cannot be started.
+    static WorkerPool* get() {
+        static std::once_flag at_fork;
+        std::call_once(at_fork, [] { pthread_atfork(nullptr, nullptr, [] { slot() = nullptr; }); });
+        static std::mutex create;
+        std::lock_guard<std::mutex> lock(create);
+        if (slot() == nullptr && !failed()) {
+            try {
+                slot() = new WorkerPool(resolve_threads(0));
+            } catch (...) {  // no threads to be had: every call spawns (or runs serially) instead
+                failed() = true;
+            }
+        }
+        return slot();
+    }
+    int size() const { return static_cast<int>(workers_.size()); }
+
+    // Runs task(0..n-1) on up to `threads` workers; false (nothing run) when the pool is busy.
+    bool try_run(int n, int threads, const std::function<void(int)>& task, const Poll& poll) {
+        std::unique_lock<std::mutex> busy(busy_, std::try_to_lock);
+        if (!busy.owns_lock()) return false;
+        Job job;
+        job.n = n;
+        job.limit = std::min({threads, n, size()});
+        job.task = &task;
+        std::unique_lock<std::mutex> lock(mutex_);
+        job_ = &job;
+        ++generation_;
+        wake_.notify_all();
+        bool cancelled = false;
+        // done when every task is claimed (or the loop stopped) and no worker is inside it
+        while (!((job.next >= n || job.stop) && job.inside == 0 && (job.joined > 0 || job.stop))) {
+            done_.wait_for(lock, Poll::kInterval);
+            if (!cancelled && !job.stop) {
+                lock.unlock();
+                if (poll.stop_requested()) cancelled = true;
+                lock.lock();
+                if (cancelled) job.stop = true;
+            }
+        }
+        job_ = nullptr;  // under the lock: no worker joins a finished job
+        lock.unlock();
+        if (job.error) std::rethrow_exception(job.error);
+        if (cancelled) poll.check();
+        return true;
+    }
+
+  private:
+    struct Job {
+        int n = 0, limit = 0, joined = 0, inside = 0;
+        std::atomic<int> next{0};
+        std::atomic<bool> stop{false};
+        const std::function<void(int)>* task = nullptr;
+        std::exception_ptr error;
+    };
+    explicit WorkerPool(int count) {
+        workers_.reserve(count);
+        for (int t = 0; t < count; ++t) workers_.emplace_back([this] { loop(); });
+        for (auto& w : workers_) w.detach();
+    }
+    static WorkerPool*& slot() {
+        static WorkerPool* pool = nullptr;
+        return pool;
+    }
+    static bool& failed() {
+        static bool f = false;
+        return f;
+    }
+    void loop() {
+        uint64_t seen = 0;
+        std::unique_lock<std::mutex> lock(mutex_);
+        for (;;) {
+            wake_.wait(lock, [&] { return generation_ != seen; });
+            seen = generation_;
+            Job* job = job_;
+            if (job == nullptr || job->joined >= job->limit) continue;
+            ++job->joined;
+            ++job->inside;
+            lock.unlock();
+            try {
+                for (int i = job->next++; i < job->n && !job->stop; i = job->next++) (*job->task)(i);
+            } catch (...) {
+                std::lock_guard<std::mutex> relock(mutex_);
+                if (!job->error) job->error = std::current_exception();
+                job->stop = true;
+            }
+            lock.lock();
+            if (--job->inside == 0) done_.notify_all();
+        }
+    }
+    std::vector<std::thread> workers_;
+    std::mutex busy_, mutex_;
+    std::condition_variable wake_, done_;
+    Job* job_ = nullptr;
+    uint64_t generation_ = 0;
+};
+
+inline void parallel_for(int n, int threads, const std::function<void(int)>& task, const Poll& poll) {
+    if (n <= 0) return;
+    poll.check();
+    threads = std::min(resolve_threads(threads), n);
+    WorkerPool* pool = threads <= 1 ? nullptr : WorkerPool::get();
+    if (pool && threads <= pool->size() && pool->try_run(n, threads, task, poll)) return;
+    parallel_for_spawned(n, threads, task, poll);
 }
 
 }  // namespace tigd

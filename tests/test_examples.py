@@ -48,7 +48,9 @@ def test_silhouette_and_depth_fits_converge(tmp_path):
         res = pose_fit.main(flags + ["--solver", "lm", "--iters", "20", "--size", "64", "--spp", "8", "--target-spp",
                                      "64", "--quiet", "--out", str(tmp_path)])
         h = res["history"]
-        assert h[-1, 1] < 0.005 and h[-1, 2] < 0.5, (flags, h[-1])
+        # from 30 degrees; at 8 spp the fit's floor is the estimate's noise (0.1-0.55 degrees over
+        # perturbation seeds), so the rotation bound is 1 degree: convergence, not a noise level
+        assert h[-1, 1] < 0.005 and h[-1, 2] < 1.0, (flags, h[-1])
 
 
 def test_pose_fit_prints_final_line(tmp_path):

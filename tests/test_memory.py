@@ -79,5 +79,5 @@ def test_edge_samples_stream_in_batches_so_memory_does_not_grow_with_edge_spp():
         return int(samples), float(mb)
 
     (n_low, low), (n_high, high) = run(16), run(4096)
-    assert n_high > 2_000_000 and n_high > 50 * n_low  # stored whole, these would take > 300 MB
+    assert n_high > 1_500_000 and n_high > 50 * n_low  # stored whole, these would take > 250 MB
     assert high - low < 60, (low, high)

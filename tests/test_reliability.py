@@ -126,6 +126,32 @@ def _job(mesh, seed):
     return img.detach().clone(), t.grad.clone()
 
 
+def test_a_forked_child_renders_with_its_own_workers(sphere):
+    """The kernels keep worker threads between calls; a forked child has none of them
+    and must start its own (not wait forever on the parent's)."""
+    ref_img, ref_grad = _job(sphere, 3)  # the parent's pool exists from here on
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: render, report equality, leave without running pytest's teardown
+        try:
+            img, grad = _job(sphere, 3)
+            ok = torch.equal(img, ref_img) and torch.equal(grad, ref_grad)
+            os.write(write, b"1" if ok else b"0")
+        finally:
+            os._exit(0)
+    os.close(write)
+    deadline = time.time() + 60
+    while os.waitpid(pid, os.WNOHANG) == (0, 0):
+        if time.time() > deadline:
+            os.kill(pid, 9)
+            os.waitpid(pid, 0)
+            break
+        time.sleep(0.05)
+    got = os.read(read, 1)
+    os.close(read)
+    assert got == b"1", "the forked child hung or rendered something else"
+
+
 def test_threads_match_serial(sphere):
     serial = [_job(sphere, s) for s in range(6)]
     results = [None] * 6
