@@ -160,15 +160,17 @@ class WorkerPool {
         static std::mutex create;
         std::lock_guard<std::mutex> lock(create);
         if (slot() == nullptr && !failed()) {
-            try {
-                slot() = new WorkerPool(resolve_threads(0));
-            } catch (...) {  // no threads to be had: every call spawns (or runs serially) instead
+            WorkerPool* pool = new WorkerPool(resolve_threads(0));
+            if (pool->size() > 0) {
+                slot() = pool;
+            } else {  // no threads to be had: every call spawns (or runs serially) instead
+                delete pool;
                 failed() = true;
             }
         }
         return slot();
     }
-    int size() const { return static_cast<int>(workers_.size()); }
+    int size() const { return size_; }
 
     // Runs task(0..n-1) on up to `threads` workers; false (nothing run) when the pool is busy.
     bool try_run(int n, int threads, const std::function<void(int)>& task, const Poll& poll) {
@@ -209,9 +211,14 @@ class WorkerPool {
         std::exception_ptr error;
     };
     explicit WorkerPool(int count) {
-        workers_.reserve(count);
-        for (int t = 0; t < count; ++t) workers_.emplace_back([this] { loop(); });
-        for (auto& w : workers_) w.detach();
+        for (int t = 0; t < count; ++t) {
+            try {
+                std::thread([this] { loop(); }).detach();
+                ++size_;
+            } catch (...) {  // fewer threads than cores: the pool serves loops that ask for no more
+                break;
+            }
+        }
     }
     static WorkerPool*& slot() {
         static WorkerPool* pool = nullptr;
@@ -243,7 +250,7 @@ class WorkerPool {
             if (--job->inside == 0) done_.notify_all();
         }
     }
-    std::vector<std::thread> workers_;
+    int size_ = 0;
     std::mutex busy_, mutex_;
     std::condition_variable wake_, done_;
     Job* job_ = nullptr;
