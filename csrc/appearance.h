@@ -44,6 +44,7 @@ inline TexelTaps texel_taps(const MeshLook& look, double u, double v) {
     TexelTaps t;
     const int W = look.tex_w, H = look.tex_h;
     auto wrap = [](double x, int n) {
+        if (x >= 0 && x < n) return static_cast<int>(x);  // inside the texture: no fmod (a libm call per tap)
         double f = std::fmod(x, static_cast<double>(n));
         if (f < 0) f += n;
         int i = static_cast<int>(f);
