@@ -216,21 +216,27 @@ struct EdgePlan {
 };
 
 namespace {
+// Runs f(chunk, k) for every k in [k0, k1), in parallel chunks of kChunk consecutive k.
+int chunks_of(int64_t k0, int64_t k1) { return static_cast<int>((k1 - k0 + kChunk - 1) / kChunk); }
+template <class F>
+void parallel_chunks(int64_t k0, int64_t k1, int threads, const Poll& poll, F&& f) {
+    parallel_for(
+        chunks_of(k0, k1), threads,
+        [&](int c) {
+            const int64_t end = std::min<int64_t>(k1, k0 + static_cast<int64_t>(c + 1) * kChunk);
+            for (int64_t k = k0 + static_cast<int64_t>(c) * kChunk; k < end; ++k) f(c, k);
+        },
+        poll);
+}
+
 // Runs make(k, out) for samples [k0, k1) in parallel; the results come back in sample order.
 template <class T, class Make>
 std::vector<T> sample_in_parallel(int64_t k0, int64_t k1, int threads, const Poll& poll, Make&& make) {
-    const int chunks = static_cast<int>((k1 - k0 + kChunk - 1) / kChunk);
-    std::vector<std::vector<T>> parts(chunks);
-    parallel_for(
-        chunks, threads,
-        [&](int c) {
-            const int64_t end = std::min<int64_t>(k1, k0 + static_cast<int64_t>(c + 1) * kChunk);
-            for (int64_t k = k0 + static_cast<int64_t>(c) * kChunk; k < end; ++k) {
-                T out;
-                if (make(k, out)) parts[c].push_back(out);
-            }
-        },
-        poll);
+    std::vector<std::vector<T>> parts(chunks_of(k0, k1));
+    parallel_chunks(k0, k1, threads, poll, [&](int c, int64_t k) {
+        T out;
+        if (make(k, out)) parts[c].push_back(out);
+    });
     std::vector<T> all;
     for (auto& part : parts) all.insert(all.end(), part.begin(), part.end());
     return all;
@@ -382,17 +388,18 @@ BoundaryTerms::BoundaryTerms(const TopLevel& top, const SampleContext& context, 
       intersection_(new EdgePlan) {
     for (int l = 0; l < p_.num_lights; ++l) shadow_.emplace_back(new EdgePlan);
     if (s_.edge_spp <= 0) return;
+    const bool shadows = s_.shadow_edges && s_.channels.rgb == 0;
     // the plans are independent (camera contours, intersection curves, light contours): one thread each
     std::vector<void (BoundaryTerms::*)()> plans;
     if (s_.primary_edges) plans.push_back(&BoundaryTerms::plan_primary);
     if (!s_.intersection_pairs.empty()) plans.push_back(&BoundaryTerms::plan_intersections);
-    if (s_.shadow_edges && s_.channels.rgb == 0) plans.push_back(&BoundaryTerms::plan_shadows);
+    if (shadows) plans.push_back(&BoundaryTerms::plan_shadows);
     if (plans.size() == 1) {
         (this->*plans[0])();
     } else {
         parallel_for(static_cast<int>(plans.size()), s_.threads, [&](int i) { (this->*plans[i])(); }, poll_);
     }
-    if (s_.shadow_edges && s_.channels.rgb == 0) guide_shadows();
+    if (shadows) guide_shadows();  // its pilots run their own parallel loop, from this (the polling) thread
 }
 
 BoundaryTerms::~BoundaryTerms() = default;
@@ -598,16 +605,10 @@ void BoundaryTerms::guide_shadows() {
         EdgePlan& plan = *shadow_[l];
         const int64_t n = static_cast<int64_t>(plan.cands.size());
         std::vector<char> counts(n, 0);
-        parallel_for(
-            static_cast<int>((n + kChunk - 1) / kChunk), s_.threads,
-            [&](int chunk) {
-                const int64_t end = std::min<int64_t>(n, static_cast<int64_t>(chunk + 1) * kChunk);
-                for (int64_t i = static_cast<int64_t>(chunk) * kChunk; i < end; ++i) {
-                    ShadowEdgeSample probe;
-                    counts[i] = shadow_sample(l, static_cast<size_t>(i), 0.5, probe);
-                }
-            },
-            poll_);
+        parallel_chunks(0, n, s_.threads, poll_, [&](int, int64_t i) {
+            ShadowEdgeSample probe;
+            counts[i] = shadow_sample(l, static_cast<size_t>(i), 0.5, probe);
+        });
         std::vector<Candidate> cands = std::move(plan.cands);
         double before = 0, after = 0;
         for (int64_t i = 0; i < n; ++i) {

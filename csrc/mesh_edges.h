@@ -49,18 +49,21 @@ struct MeshEdges {
 // vertices: V*3, faces: F*3 (indices validated by the caller).
 MeshEdges build_mesh_edges(const std::vector<double>& vertices, const std::vector<uint32_t>& faces);
 
-// Whether edge e is a contour generator seen from `eye` (rest frame): both
-// of its faces lie on the same side of the plane through the eye and the
-// edge (or it is an open boundary). Independent of winding. `inside` gets
-// the index k (0 or 1) of the face whose opposite vertex lies farthest from
-// that plane: it tells on which side of the edge the surface is.
-// `eye_c` is the eye minus E.centre (see MeshEdges::planes).
+// Sides s0, s1 of the edge's two opposite vertices with respect to a plane
+// through the edge: a contour when they agree (or on an open boundary).
 inline bool contour_from_sides(const MeshEdges& E, int64_t e, double s0, double s1, int& inside) {
     inside = 0;
     if (E.face[2 * e + 1] == MeshEdges::kNone) return true;
     inside = std::fabs(s0) >= std::fabs(s1) ? 0 : 1;
     return s0 * s1 >= 0 && (s0 != 0 || s1 != 0);
 }
+
+// Whether edge e is a contour generator seen from an eye (rest frame; `eye_c`
+// is the eye minus E.centre, see MeshEdges::planes): both of its faces lie on
+// the same side of the plane through the eye and the edge (or it is an open
+// boundary). Independent of winding. `inside` gets the index k (0 or 1) of
+// the face whose opposite vertex lies farthest from that plane: it tells on
+// which side of the edge the surface is.
 inline bool is_contour_from_point(const MeshEdges& E, int64_t e, const Vec3& eye_c, int& inside) {
     const MeshEdges::FacePlanes& f = E.planes[e];
     return contour_from_sides(E, e, f.offset[0] - dot(f.n[0], eye_c), f.offset[1] - dot(f.n[1], eye_c), inside);

@@ -145,6 +145,9 @@ class Mesh:
         self._corner_normals = None
         self._albedo_t = torch.tensor(self.albedo, dtype=torch.float64)  # the render path reads torch, not numpy
         self._bounds = (self.vertices.min(axis=0), self.vertices.max(axis=0))
+        lo, hi = self._bounds
+        self._box = _frozen(np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]),
+                            np.float64)
         diag = float(np.linalg.norm(self._bounds[1] - self._bounds[0]))
         self.size = diag if diag > 0 else max(1.0, float(np.abs(self.vertices).max()))  # offsets scale with it
         self._bvh = None
@@ -225,11 +228,6 @@ class Mesh:
 
     def box_corners(self) -> np.ndarray:
         """(8, 3) corners of the rest-frame bounding box (read-only)."""
-        if getattr(self, "_box", None) is None:
-            lo, hi = self._bounds
-            c = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-            c.flags.writeable = False
-            self._box = c
         return self._box
 
     def plane(self):
