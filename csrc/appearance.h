@@ -29,6 +29,11 @@ struct MeshLook {
 struct Appearance {
     std::vector<MeshLook> mesh;  // one per mesh (defaults: a plain albedo)
     const MeshLook& of(int m) const { return mesh[m]; }
+    bool any_textured() const {
+        for (const MeshLook& l : mesh)
+            if (l.textured()) return true;
+        return false;
+    }
 };
 
 // Up to four texels and their weights: the texture's value at a uv is sum_k w_k T[index_k].
@@ -75,6 +80,16 @@ inline void corner_lerp(const T* data, int k, uint32_t f, double b1, double b2, 
     const T* c = data + static_cast<size_t>(f) * 3 * k;
     const double b0 = 1.0 - b1 - b2;
     for (int i = 0; i < k; ++i) out[i] = b0 * c[i] + b1 * c[k + i] + b2 * c[2 * k + i];
+}
+
+// Starts loading the texels a hit on face f at (b1, b2) will be shaded with:
+// a large texture's texels are cache misses, and tracing the hit's shadow
+// rays first gives them time to arrive (no effect on any value).
+inline void prefetch_texels(const MeshLook& look, uint32_t f, float b1, float b2) {
+    double uv[2];
+    corner_lerp(look.corner_uv, 2, f, b1, b2, uv);
+    const TexelTaps t = texel_taps(look, uv[0], uv[1]);
+    for (int k = 0; k < t.count; ++k) __builtin_prefetch(look.texture + 3 * static_cast<size_t>(t.index[k]));
 }
 
 // Hanika's shadow-terminator offset ("Hacking the shadow terminator", 2021):

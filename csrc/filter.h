@@ -20,27 +20,38 @@ inline int floor_int(double x) {
 // (Cody-Waite, ln2 in two parts), exp(r) by its Taylor series to degree 11
 // (truncation below 2e-16), times 2^n built in the exponent bits. The splat's
 // Gaussian taps call it four times per sample.
+template <int N>
+inline void fast_exp_n(const double* x, double* y) {
+    // N at once, branch-free: the compiler evaluates the N polynomials in SIMD lanes
+    for (int i = 0; i < N; ++i) {
+        const double t = x[i] * 1.4426950408889634;
+        // round to nearest in integer arithmetic: std::nearbyint is a libm call on baseline x86-64
+        const int64_t ni = static_cast<int64_t>(t + (t >= 0 ? 0.5 : -0.5));
+        const double n = static_cast<double>(ni);
+        const double r = (x[i] - n * 0.693147180369123816490) - n * 1.90821492927058770002e-10;
+        double p = 1.0 / 39916800.0;
+        p = p * r + 1.0 / 3628800.0;
+        p = p * r + 1.0 / 362880.0;
+        p = p * r + 1.0 / 40320.0;
+        p = p * r + 1.0 / 5040.0;
+        p = p * r + 1.0 / 720.0;
+        p = p * r + 1.0 / 120.0;
+        p = p * r + 1.0 / 24.0;
+        p = p * r + 1.0 / 6.0;
+        p = p * r + 0.5;
+        p = p * r + 1.0;
+        p = p * r + 1.0;
+        const int64_t bits = (ni + 1023) << 52;
+        double scale;
+        std::memcpy(&scale, &bits, sizeof(scale));
+        y[i] = p * scale;
+    }
+}
+
 inline double fast_exp(double x) {
-    const double t = x * 1.4426950408889634;
-    // round to nearest in integer arithmetic: std::nearbyint is a libm call on baseline x86-64
-    const double n = static_cast<double>(static_cast<int64_t>(t + (t >= 0 ? 0.5 : -0.5)));
-    const double r = (x - n * 0.693147180369123816490) - n * 1.90821492927058770002e-10;
-    double p = 1.0 / 39916800.0;
-    p = p * r + 1.0 / 3628800.0;
-    p = p * r + 1.0 / 362880.0;
-    p = p * r + 1.0 / 40320.0;
-    p = p * r + 1.0 / 5040.0;
-    p = p * r + 1.0 / 720.0;
-    p = p * r + 1.0 / 120.0;
-    p = p * r + 1.0 / 24.0;
-    p = p * r + 1.0 / 6.0;
-    p = p * r + 0.5;
-    p = p * r + 1.0;
-    p = p * r + 1.0;
-    const int64_t bits = (static_cast<int64_t>(n) + 1023) << 52;
-    double scale;
-    std::memcpy(&scale, &bits, sizeof(scale));
-    return p * scale;
+    double y;
+    fast_exp_n<1>(&x, &y);
+    return y;
 }
 
 enum class FilterKind { Box = 0, Tent = 1, Gaussian = 2 };
@@ -102,26 +113,45 @@ struct FilterTaps {
     int first = 0, count = 0;
     double w[kMax], dw[kMax];
 
+    // The Gaussian's taps in two steps, so that a footprint's two axes share one
+    // 4-wide exp: consecutive taps differ by 1 px, exp(-a (s+1)^2) = exp(-a s^2) exp(-a (2 s + 1)),
+    // so two exp() per axis instead of one per tap (this is the hot path of splatting).
+    // Pixel p has centre p + 0.5 and is reached when |p + 0.5 - u| < radius.
+    // start: sets `first` and the two exponents (false: far outside any image, no taps).
+    bool gaussian_start(const Filter& f, double u, double* exponents) {
+        count = 0;
+        first = 0;
+        exponents[0] = exponents[1] = 0;
+        if (!(std::fabs(u) < 1e9)) return false;  // a point near the camera plane: no taps
+        first = floor_int(u - 0.5 - f.radius) + 1;
+        const double a = 1.0 / (2 * f.sigma * f.sigma), s = first + 0.5 - u;
+        exponents[0] = -a * s * s;
+        exponents[1] = -a * (2 * s + 1);
+        return true;
+    }
+    void gaussian_finish(const Filter& f, double u, const double* e_c) {
+        const double a = 1.0 / (2 * f.sigma * f.sigma), step = f.step;
+        double s = first + 0.5 - u, e = e_c[0], c = e_c[1];
+        for (; s < f.radius && count < kMax; s += 1.0, ++count) {
+            w[count] = s > -f.radius ? f.norm * (e - f.tail) : 0.0;
+            dw[count] = s > -f.radius ? f.norm * e * s * (2 * a) : 0.0;  // d/du of w(s), s = p + 0.5 - u
+            e *= c;
+            c *= step;
+        }
+    }
+
     void compute(const Filter& f, double u) {
-        // pixel p has centre p + 0.5 and is reached when |p + 0.5 - u| < radius
+        if (f.kind == FilterKind::Gaussian) {
+            double x[2], y[2];
+            if (!gaussian_start(f, u, x)) return;
+            fast_exp_n<2>(x, y);
+            gaussian_finish(f, u, y);
+            return;
+        }
         count = 0;
         first = 0;
         if (!(std::fabs(u) < 1e9)) return;  // far outside any image (a point near the camera plane): no taps
         first = floor_int(u - 0.5 - f.radius) + 1;
-        if (f.kind == FilterKind::Gaussian) {
-            // consecutive taps differ by 1 px: exp(-a (s+1)^2) = exp(-a s^2) exp(-a (2 s + 1)),
-            // so two exp() per axis instead of one per tap (this loop is the hot path of splatting)
-            const double a = 1.0 / (2 * f.sigma * f.sigma), step = f.step;
-            double s = first + 0.5 - u;
-            double e = fast_exp(-a * s * s), c = fast_exp(-a * (2 * s + 1));
-            for (; s < f.radius && count < kMax; s += 1.0, ++count) {
-                w[count] = s > -f.radius ? f.norm * (e - f.tail) : 0.0;
-                dw[count] = s > -f.radius ? f.norm * e * s * (2 * a) : 0.0;  // d/du of w(s), s = p + 0.5 - u
-                e *= c;
-                c *= step;
-            }
-            return;
-        }
         for (int p = first; p + 0.5 - u < f.radius && count < kMax; ++p, ++count) {
             double wi, dwi;
             f.eval(p + 0.5 - u, wi, dwi);

@@ -17,6 +17,7 @@ constexpr int kBandRows = 8;   // rows of samples per task
 constexpr int kPacket = 4;     // 4x4 pixels per packet of 16 rays
 constexpr int kRecordChunk = 4096;
 constexpr int kTangentsPerPass = 16;  // sample_eval.h: splat_tangent's kMaxK
+constexpr size_t kPrefetchAhead = 8;  // kept hits between a texel prefetch and its use
 
 // Fills a packet of primary rays from the camera centre through (us, vs).
 void make_primary_packet(const SampleContext& c, const double* us, const double* vs, RTCRayHit16& rh, Vec3* dirs) {
@@ -168,7 +169,9 @@ void Integrator::trace_packet(const Task& t, const int* valid, const double* us,
             rec[i].logJ0 = log_area_jacobian(c.intr, xc, nc, pr, s_.grazing_cos);
             if (!std::isfinite(rec[i].logJ0)) continue;
         }
-        smooth |= look_.of(static_cast<int>(m)).smooth();
+        const MeshLook& look = look_.of(static_cast<int>(m));
+        if (look.textured()) prefetch_texels(look, rec[i].face, rec[i].b1, rec[i].b2);
+        smooth |= look.smooth();
         xw[i] = xwi;
         nw[i] = nwi;
         hit[i] = -1;
@@ -208,11 +211,12 @@ void Integrator::trace_packet(const Task& t, const int* valid, const double* us,
         for (int i = 0; i < 16; ++i)
             if (svalid[i] && sr.tfar[i] >= 0) rec[i].visible |= (uint64_t{1} << l);
     }
-    Vec3 traced[2];
+    Vec3 traced[3];
     for (int i = 0; i < 16; ++i) {
         if (!hit[i]) continue;
         traced[0] = xw[i];
         traced[1] = nw[i];
+        traced[2] = ns_w[i];
         consume(rec[i], us[i], vs[i], traced);
     }
 }
@@ -285,7 +289,15 @@ void Integrator::for_each_packet(int band, PacketFn&& fn) const {
 template <class Consume>
 void Integrator::task_hits(int k, const SampleCache* cache, Consume&& consume) const {
     if (cache && cache->has(k)) {
-        cache->band(k).for_each(consume);
+        if (!look_.any_textured()) return cache->band(k).for_each(consume);
+        // kept hits: start loading the texels of the hit a few records ahead (see prefetch_texels)
+        cache->band(k).for_each_ahead(
+            kPrefetchAhead,
+            [&](const HitRecord& r) {
+                const MeshLook& look = look_.of(r.mesh);
+                if (look.textured()) prefetch_texels(look, r.face, r.b1, r.b2);
+            },
+            consume);
     } else {
         trace_band<false>(task(k), [&](const HitRecord& r, double, double, const Vec3*) { consume(r); },
                           [](int, double, double) {});

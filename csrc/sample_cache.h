@@ -83,6 +83,17 @@ class HitList {
         blocks_.clear();
         last_ = 0;
     }
+    size_t size() const { return blocks_.empty() ? 0 : (blocks_.size() - 1) * kHitBlock + last_; }
+    const HitRecord& operator[](size_t i) const { return blocks_[i / kHitBlock][i % kHitBlock]; }
+    // f on every hit in order, and ahead(the hit `distance` later) before it (prefetching)
+    template <class A, class F>
+    void for_each_ahead(size_t distance, A&& ahead, F&& f) const {
+        const size_t n = size();
+        for (size_t i = 0; i < n; ++i) {
+            if (i + distance < n) ahead((*this)[i + distance]);
+            f((*this)[i]);
+        }
+    }
     template <class F>
     void for_each(F&& f) const {
         for (size_t b = 0; b < blocks_.size(); ++b) {

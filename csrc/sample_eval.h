@@ -63,8 +63,9 @@ inline double albedo_of(const SampleContext& c, int m, int ch) { return c.p.albe
 // `at_trace_pose`: p is the pose the sample was traced at (render), so
 // J_A / J_A0 = 1 without computing either. `derivatives` false: the image
 // alone will be made (no projection Jacobian, no area-term derivatives).
-// `traced`: the world point and normal tracing just computed (at the trace
-// pose), so that they are not computed again.
+// `traced`: the world point, geometric normal and shading normal tracing just
+// computed (at the trace pose; the shading normal for its shadow rays), so
+// that they are not computed again.
 inline SampleEval evaluate_sample(const HitRecord& r, const SampleContext& c, bool at_trace_pose,
                                   bool derivatives = true, const Vec3* traced = nullptr) {
     SampleEval e;
@@ -89,17 +90,21 @@ inline SampleEval evaluate_sample(const HitRecord& r, const SampleContext& c, bo
     if (!std::isfinite(e.jr)) return e;
     e.valid = true;
     e.ns_rest = r.n_rest;
-    if (look.smooth()) {
-        double n[3];
-        corner_lerp(look.corner_normal, 3, r.face, r.b1, r.b2, n);
-        Vec3 ns{n[0], n[1], n[2]};
-        const double len = length(ns);
-        if (len > 0) {
-            ns = (1.0 / len) * ns;
-            e.ns_rest = dot(ns, r.n_rest) < 0 ? -ns : ns;  // two-sided, like the geometric normal
+    if (traced && !derivatives) {
+        e.ns_w = traced[2];  // ns_rest stays geometric: only derivatives use it
+    } else {
+        if (look.smooth()) {
+            double n[3];
+            corner_lerp(look.corner_normal, 3, r.face, r.b1, r.b2, n);
+            Vec3 ns{n[0], n[1], n[2]};
+            const double len = length(ns);
+            if (len > 0) {
+                ns = (1.0 / len) * ns;
+                e.ns_rest = dot(ns, r.n_rest) < 0 ? -ns : ns;  // two-sided, like the geometric normal
+            }
         }
+        e.ns_w = look.smooth() ? mul(c.p.mesh_R(m), e.ns_rest) : e.nw;
     }
-    e.ns_w = look.smooth() ? mul(c.p.mesh_R(m), e.ns_rest) : e.nw;
     if (look.corner_uv) corner_lerp(look.corner_uv, 2, r.face, r.b1, r.b2, e.uv);
     if (look.textured()) {
         const TexelTaps t = texel_taps(look, e.uv[0], e.uv[1]);
@@ -136,7 +141,18 @@ inline SampleEval evaluate_sample(const HitRecord& r, const SampleContext& c, bo
 // Filter taps of a sample in both image axes.
 struct Footprint {
     FilterTaps x, y;
-    Footprint(const Filter& f, double u, double v) { x.compute(f, u); y.compute(f, v); }
+    Footprint(const Filter& f, double u, double v) {
+        if (f.kind != FilterKind::Gaussian) {
+            x.compute(f, u);
+            y.compute(f, v);
+            return;
+        }
+        double in[4], out[4];  // both axes' exponentials in one 4-wide exp
+        const bool ox = x.gaussian_start(f, u, in), oy = y.gaussian_start(f, v, in + 2);
+        fast_exp_n<4>(in, out);
+        if (ox) x.gaussian_finish(f, u, out);
+        if (oy) y.gaussian_finish(f, v, out + 2);
+    }
 };
 
 // Rows [row0, row1) of an image of width `width` with `stride` values a
