@@ -56,7 +56,21 @@ struct SampleEval {
     double S[3] = {0, 0, 0};     // sum over the visible lights of I_l g_l: radiance = albedo * base * S
     double uv[2] = {0, 0};
     double value[Channels::kMax];  // the render's channels, filled by evaluate_sample (not zeroed: hot path)
+    // With derivatives: the visible lights' terms among the first kKeptLights, so that the
+    // reverse and forward modes do not evaluate them again (light_term below).
+    static constexpr int kKeptLights = 4;
+    bool lights_kept = false;
+    union KeptLight {  // left uninitialised (the image alone never fills it: hot path)
+        LightTerm t;
+        KeptLight() {}
+    } light[kKeptLights];
 };
+
+// Light l's term at an evaluated sample (l visible from it).
+inline LightTerm light_term(const SampleEval& e, const SampleContext& c, int m, int l) {
+    if (e.lights_kept && l < SampleEval::kKeptLights) return e.light[l].t;
+    return light_term(c.s.light_kind[l], e.xw, e.ns_w, c.p.light_v(l), c.s.light_rmin(m));
+}
 
 inline double albedo_of(const SampleContext& c, int m, int ch) { return c.p.albedo[3 * m + ch]; }
 
@@ -122,9 +136,16 @@ inline SampleEval evaluate_sample(const HitRecord& r, const SampleContext& c, bo
     }
     const Channels& chn = s.channels;
     if (chn.rgb >= 0) {
+        e.lights_kept = derivatives;
         for (int l = 0; l < c.p.num_lights; ++l) {
             if (!((r.visible >> l) & 1u)) continue;
-            const double g = light_value(s.light_kind[l], e.xw, e.ns_w, c.p.light_v(l), s.light_rmin(m));
+            double g;
+            if (derivatives && l < SampleEval::kKeptLights) {  // the same arithmetic for g as light_value
+                e.light[l].t = light_term(s.light_kind[l], e.xw, e.ns_w, c.p.light_v(l), s.light_rmin(m));
+                g = e.light[l].t.g;
+            } else {
+                g = light_value(s.light_kind[l], e.xw, e.ns_w, c.p.light_v(l), s.light_rmin(m));
+            }
             for (int ch = 0; ch < 3; ++ch) e.S[ch] += c.p.light_I[3 * l + ch] * g;
         }
         for (int ch = 0; ch < 3; ++ch) e.value[chn.rgb + ch] = albedo_of(c, m, ch) * e.base[ch] * e.S[ch];
@@ -315,7 +336,7 @@ inline void accumulate_gradient(const SampleEval& e, const HitRecord& r, const S
         for (int ch = 0; ch < 3; ++ch) rho[ch] = albedo_of(c, m, ch) * e.base[ch];
         for (int l = 0; l < c.p.num_lights; ++l) {
             if (!((r.visible >> l) & 1u)) continue;
-            const LightTerm lt = light_term(s.light_kind[l], e.xw, e.ns_w, c.p.light_v(l), s.light_rmin(m));
+            const LightTerm lt = light_term(e, c, m, l);
             if (lt.g == 0) continue;
             double kl = 0;
             for (int ch = 0; ch < 3; ++ch) {
@@ -393,7 +414,7 @@ inline void splat_tangent(const SampleEval& e, const HitRecord& r, const SampleC
             }
             for (int l = 0; l < c.p.num_lights; ++l) {
                 if (!((r.visible >> l) & 1u)) continue;
-                const LightTerm lt = light_term(s.light_kind[l], e.xw, e.ns_w, c.p.light_v(l), s.light_rmin(m));
+                const LightTerm lt = light_term(e, c, m, l);
                 if (lt.g == 0) continue;
                 const double dg = dot(lt.dg_dx, mo.dxw) + dot(lt.dg_dn, dns) + dot(lt.dg_dvec, dk.light_v(l));
                 for (int ch = 0; ch < 3; ++ch) {
