@@ -156,9 +156,16 @@ class WorkerPool {
     // The process's pool, or nullptr when its threads cannot be started.
     static WorkerPool* get() {
         static std::once_flag at_fork;
-        std::call_once(at_fork, [] { pthread_atfork(nullptr, nullptr, [] { slot() = nullptr; }); });
-        static std::mutex create;
-        std::lock_guard<std::mutex> lock(create);
+        // fork waits for a pool being created (prepare), and the child, whose copy of the
+        // lock its forking thread holds, releases it and starts afresh
+        std::call_once(at_fork, [] {
+            pthread_atfork([] { create_mutex().lock(); }, [] { create_mutex().unlock(); },
+                           [] {
+                               slot() = nullptr;
+                               create_mutex().unlock();
+                           });
+        });
+        std::lock_guard<std::mutex> lock(create_mutex());
         if (slot() == nullptr && !failed()) {
             WorkerPool* pool = new WorkerPool(resolve_threads(0));
             if (pool->size() > 0) {
@@ -219,6 +226,10 @@ class WorkerPool {
                 break;
             }
         }
+    }
+    static std::mutex& create_mutex() {
+        static std::mutex m;
+        return m;
     }
     static WorkerPool*& slot() {
         static WorkerPool* pool = nullptr;
