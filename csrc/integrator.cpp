@@ -35,6 +35,47 @@ void commit_sparse(const SparseGrad& g, AppearanceGrad& out) {
     }
 }
 
+// Reverse mode over n tasks of hits in parallel, one ParamSet per task:
+// setup(k) gives task k's context, its gradient image and a zero set; hits(k, f)
+// calls f on each of its hits, each evaluated at the trace pose or not. A task
+// sums into its own set (neighbouring entries of one shared array would share
+// cache lines, and two threads writing them would thrash) and commits its
+// sparse appearance gradients in task order: the same sums on any thread count.
+struct GradientTask {
+    SampleContext c;
+    const double* grad_image;
+    ParamSet zeros;
+};
+template <class Setup, class Hits>
+std::vector<ParamSet> gradient_tasks(int n, int threads, bool at_trace_pose, const Poll& poll, AppearanceGrad* agrad,
+                                     Setup&& setup, Hits&& hits) {
+    std::vector<ParamSet> partial(n);
+    InOrder order;
+    parallel_for(
+        n, threads,
+        [&](int k) {
+            const GradientTask t = setup(k);
+            const Settings& s = t.c.s;
+            const double w = 1.0 / s.spp;
+            ParamSet acc = t.zeros;
+            SparseGrad sparse;
+            try {
+                hits(k, [&](const HitRecord& r) {
+                    if (!s.wants_grad(r.mesh)) return;  // a static mesh: its samples add nothing
+                    accumulate_gradient(evaluate_sample(r, t.c, at_trace_pose), r, t.c, w, t.grad_image, acc,
+                                        agrad ? &sparse : nullptr);
+                });
+                if (agrad) order.run(k, [&] { commit_sparse(sparse, *agrad); });
+            } catch (...) {
+                order.abort();
+                throw;
+            }
+            partial[k] = std::move(acc);
+        },
+        poll);
+    return partial;
+}
+
 // Each task splats into a private strip of rows [rows[k].first, rows[k].second)
 // of image image_of[k]; every pixel is then base + the strips of its image that
 // cover it, added in task order: no locks, no barrier between tasks, and the
@@ -426,33 +467,15 @@ void Integrator::run_boundary(const std::function<void(int, int, const BoundaryT
 std::vector<ParamSet> Integrator::gradient(const double* grad_image, const Poll& poll, const SampleCache* cache,
                                            AppearanceGrad* agrad) const {
     const int n = num_tasks(), B = static_cast<int>(p_.size()), V = p_[0].num_views, nb = num_bands();
-    std::vector<ParamSet> partial(n);
-    const double w = 1.0 / s_.spp;
     const size_t per_image = image_values();
-    InOrder order;
-    parallel_for(
-        n, s_.threads,
+    const std::vector<ParamSet> partial = gradient_tasks(
+        n, s_.threads, true, poll, agrad,
         [&](int k) {
-            // accumulate in a task-local set: neighbouring entries of `partial`
-            // share cache lines, and two threads writing them would thrash
             const Task t{k / (nb * V), (k / nb) % V, k % nb};
-            const SampleContext c = context(t.b, t.v);
-            const double* g = grad_image + static_cast<size_t>(t.b * V + t.v) * per_image;
-            ParamSet acc = p_[t.b].zeros();
-            SparseGrad sparse;
-            try {
-                task_hits(k, cache, [&](const HitRecord& r) {
-                    if (!s_.wants_grad(r.mesh)) return;  // a static mesh: its samples add nothing
-                    accumulate_gradient(evaluate_sample(r, c, true), r, c, w, g, acc, agrad ? &sparse : nullptr);
-                });
-                if (agrad) order.run(k, [&] { commit_sparse(sparse, *agrad); });
-            } catch (...) {
-                order.abort();
-                throw;
-            }
-            partial[k] = std::move(acc);
+            return GradientTask{context(t.b, t.v), grad_image + static_cast<size_t>(t.b * V + t.v) * per_image,
+                                p_[t.b].zeros()};
         },
-        poll);
+        [&](int k, auto&& f) { task_hits(k, cache, f); });
     std::vector<ParamSet> total;
     for (int b = 0; b < B; ++b) {
         ParamSet sum = p_[b].zeros();
@@ -678,32 +701,16 @@ ParamSet shade_gradient(const MeshList& meshes, const std::vector<std::vector<Hi
     for (int v = 0; v < static_cast<int>(recs.size()); ++v)
         for (size_t lo = 0; lo < recs[v].size(); lo += kRecordChunk)
             chunks.push_back({v, lo, std::min(recs[v].size(), lo + kRecordChunk)});
-    const int n = static_cast<int>(chunks.size());
-    std::vector<ParamSet> partial(n);
-    const double w = 1.0 / s.spp;
     const size_t per_image = static_cast<size_t>(s.width) * s.height * s.channels.count;
-    InOrder order;
-    parallel_for(
-        n, s.threads,
+    const std::vector<ParamSet> partial = gradient_tasks(
+        static_cast<int>(chunks.size()), s.threads, false, poll, agrad,
         [&](int k) {
-            const SampleContext c(s, p, look, meshes, chunks[k].view);
-            const double* g = grad_image + chunks[k].view * per_image;
-            ParamSet acc = p.zeros();  // task-local, as in Integrator::gradient
-            SparseGrad sparse;
-            try {
-                for (size_t i = chunks[k].lo; i < chunks[k].hi; ++i) {
-                    const HitRecord& r = recs[chunks[k].view][i];
-                    if (!s.wants_grad(r.mesh)) continue;
-                    accumulate_gradient(evaluate_sample(r, c, false), r, c, w, g, acc, agrad ? &sparse : nullptr);
-                }
-                if (agrad) order.run(k, [&] { commit_sparse(sparse, *agrad); });
-            } catch (...) {
-                order.abort();
-                throw;
-            }
-            partial[k] = std::move(acc);
+            return GradientTask{SampleContext(s, p, look, meshes, chunks[k].view),
+                                grad_image + chunks[k].view * per_image, p.zeros()};
         },
-        poll);
+        [&](int k, auto&& f) {
+            for (size_t i = chunks[k].lo; i < chunks[k].hi; ++i) f(recs[chunks[k].view][i]);
+        });
     ParamSet total = p.zeros();
     for (const ParamSet& g : partial) total.accumulate(g);
     if (s.channels.rgb == 0)
