@@ -1,0 +1,150 @@
+"""Two builds of torchigd side by side in one process: is a change faster, and does it change any bit?
+
+Separate processes on this shared machine differ by 10-15 %, so a few per cent
+cannot be seen by timing one build after the other. This script builds the
+commit --base in a scratch worktree, loads it beside the current tree's build
+(pybind11 keeps their types apart: the base is compiled under another
+internals id, and its package is loaded as torchigd_base), and then
+ 1. checks that images and translation/rotation gradients agree bit for bit
+    (bunny and Spot, terms="auto"), and prints the largest difference if not;
+ 2. alternates the base, the current build and the bare-Embree probe, and prints
+    per mesh and size the minima as ratios to the probe and the median of the
+    per-repetition ratio current/base with its quartiles (pairing the runs
+    cancels the machine's slow drifts).
+A development tool: it prints and writes nothing. Example:
+    python benchmarks/ab_builds.py --base HEAD~1 --sizes 64,256
+"""
+import argparse
+import importlib
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+import torch
+
+import torchigd
+from common import HERE, SPOT
+
+ROOT = os.path.dirname(HERE)
+BUNNY = os.path.join(ROOT, "examples", "data", "bunny.obj")
+
+
+def build_base(rev: str, scratch: str) -> str:
+    """Builds `rev` in a worktree under `scratch`; returns the directory holding package torchigd_base."""
+    tree = os.path.join(scratch, "tree")
+    subprocess.run(["git", "-C", ROOT, "worktree", "add", "--detach", "-f", tree, rev], check=True,
+                   capture_output=True)
+    try:
+        # the build splits CPPFLAGS like a shell: the backslashes keep the quotes of the string literal
+        env = dict(os.environ, CPPFLAGS=r'-DPYBIND11_COMPILER_TYPE=\"_torchigd_base\"')
+        done = subprocess.run([sys.executable, "setup.py", "build_ext", "--inplace", "-q"], cwd=tree, env=env,
+                              capture_output=True, text=True)
+        if done.returncode != 0:
+            raise RuntimeError(f"building {rev} failed:\n{done.stderr[-3000:]}")
+        pkgs = os.path.join(scratch, "pkgs")
+        shutil.copytree(os.path.join(tree, "torchigd"), os.path.join(pkgs, "torchigd_base"))
+    finally:
+        subprocess.run(["git", "-C", ROOT, "worktree", "remove", "--force", tree], capture_output=True)
+    for name in os.listdir(os.path.join(pkgs, "torchigd_base")):
+        if name.endswith(".py"):  # its custom ops under their own namespace
+            path = os.path.join(pkgs, "torchigd_base", name)
+            with open(path) as f:
+                text = f.read()
+            with open(path, "w") as f:
+                f.write(re.sub(r'"torchigd::', '"torchigd_base::', text))
+    return pkgs
+
+
+def scene(pkg, name, size):
+    """The speed benchmarks' bunny x10 or Spot (textured, smooth), built with package `pkg`."""
+    if name == "bunny":
+        base = pkg.Mesh.load(BUNNY)
+        lo, hi = base.bounds()
+        mesh = pkg.Mesh((base.vertices - (lo + hi) / 2) * 10.0, base.faces, albedo=(0.8, 0.75, 0.7))
+        direction, light_dir = (0.0, 0.0, 1.0), (1.0, 2.0, 3.0)
+    else:
+        mesh = pkg.Mesh.load(os.path.join(SPOT, "spot_triangulated.obj"), texture=os.path.join(SPOT, "spot_texture.png"),
+                             smooth=True)
+        direction, light_dir = (0.9, 0.45, -1.4), (-1.0, 1.5, -1.5)
+    lo, hi = mesh.bounds()
+    centre, diag = (lo + hi) / 2, float(np.linalg.norm(hi - lo))
+    d = np.asarray(direction) / np.linalg.norm(direction)
+    cam = pkg.Camera.look_at(eye=centre + 2.2 * diag * d, target=centre, fov=30.0, width=size, height=size)
+    light = pkg.PointLight(centre + diag * np.asarray(light_dir), 20.0 * diag * diag)
+    return mesh, cam, [light]
+
+
+def render_and_grad(pkg, mesh, cam, lights, terms, spp=16, dtype=torch.float32):
+    t = torch.zeros(3, dtype=dtype, requires_grad=True)
+    w = torch.zeros(3, dtype=dtype, requires_grad=True)
+    img = pkg.render(mesh, cam, {"translation": t, "rotation": w}, lights=lights, spp=spp, terms=terms)
+    (img * torch.linspace(0, 1, img.numel(), dtype=img.dtype).reshape(img.shape)).sum().backward()
+    return [img.detach().numpy(), t.grad.numpy(), w.grad.numpy()]
+
+
+def check_bits(pkgs):
+    for name in ("bunny", "spot"):
+        outs = [render_and_grad(p, *scene(p, name, 48), "auto", spp=8, dtype=torch.float64) for p in pkgs]
+        diffs = [float(np.abs(a - b).max()) for a, b in zip(*outs)]
+        same = all(np.array_equal(a, b) for a, b in zip(*outs))
+        print(f"{name}: image, translation and rotation gradients "
+              f"{'bit-identical' if same else 'differ by at most ' + ', '.join(f'{d:.3g}' for d in diffs)}")
+
+
+def time_pair(pkgs, labels, name, size, reps):
+    from probe import BareEmbree
+
+    scenes = [scene(p, name, size) for p in pkgs]
+    mesh0, cam0, lights0 = scenes[0]
+    probe = BareEmbree(mesh0.vertices, mesh0.faces)
+    runs = {"probe": lambda: probe.run(cam0, lights0[0].position, 16)}
+    for label, pkg, (mesh, cam, lights) in zip(labels, pkgs, scenes):
+        def fwd(pkg=pkg, mesh=mesh, cam=cam, lights=lights):
+            with torch.no_grad():
+                pkg.render(mesh, cam, {}, lights=lights, spp=16)
+        runs[(label, "forward")] = fwd
+        for terms in ("interior", "auto"):
+            runs[(label, "fwd+bwd " + terms)] = lambda pkg=pkg, s=(mesh, cam, lights), terms=terms: \
+                render_and_grad(pkg, *s, terms)
+    times = {k: [] for k in runs}
+    for f in runs.values():  # warm-up
+        f()
+    for _ in range(reps):
+        for k, f in runs.items():
+            t0 = time.perf_counter()
+            f()
+            times[k].append(time.perf_counter() - t0)
+    p = min(times["probe"])
+    print(f"{size}² {name} (probe {p * 1e3:.2f} ms)")
+    for what in ("forward", "fwd+bwd interior", "fwd+bwd auto"):
+        a, b = np.array(times[(labels[0], what)]), np.array(times[(labels[1], what)])
+        q = np.percentile(b / a, [25, 50, 75])
+        print(f"  {what:17s} / probe: {labels[0]} {a.min() / p:.3f}, {labels[1]} {b.min() / p:.3f};"
+              f"  paired {labels[1]}/{labels[0]}: {q[1]:.3f} [{q[0]:.3f}, {q[2]:.3f}]")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--base", required=True, help="the commit to compare against (e.g. HEAD~1)")
+    ap.add_argument("--sizes", default="64,256")
+    ap.add_argument("--meshes", default="bunny,spot")
+    ap.add_argument("--reps", type=int, default=20)
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as scratch:
+        print(f"building {args.base} ...", flush=True)
+        sys.path.insert(0, build_base(args.base, scratch))
+        base = importlib.import_module("torchigd_base")
+        pkgs, labels = [base, torchigd], ["base", "current"]
+        check_bits(pkgs)
+        for size in [int(s) for s in args.sizes.split(",")]:
+            for name in args.meshes.split(","):
+                time_pair(pkgs, labels, name, size, args.reps)
+
+
+if __name__ == "__main__":
+    main()
