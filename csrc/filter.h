@@ -18,8 +18,8 @@ inline int floor_int(double x) {
 // exp(x) for x in [-700, 700], within a few ulp of std::exp and several times
 // faster (no errno, no special cases): x = n ln2 + r with |r| <= ln2 / 2
 // (Cody-Waite, ln2 in two parts), exp(r) by its Taylor series to degree 11
-// (truncation below 2e-16), times 2^n built in the exponent bits. The splat's
-// Gaussian taps call it four times per sample.
+// (truncation below 2e-16), times 2^n built in the exponent bits. A sample's
+// Gaussian taps need four: fast_exp_n<4> evaluates them together.
 template <int N>
 inline void fast_exp_n(const double* x, double* y) {
     // N at once, branch-free: the compiler evaluates the N polynomials in SIMD lanes
@@ -113,17 +113,25 @@ struct FilterTaps {
     int first = 0, count = 0;
     double w[kMax], dw[kMax];
 
+    // Resets the taps and sets `first`, the first pixel reached; false when u is
+    // far outside any image (a point near the camera plane), which no tap reaches.
+    bool begin(const Filter& f, double u) {
+        count = 0;
+        first = 0;
+        if (!(std::fabs(u) < 1e9)) return false;
+        first = floor_int(u - 0.5 - f.radius) + 1;
+        return true;
+    }
+
     // The Gaussian's taps in two steps, so that a footprint's two axes share one
     // 4-wide exp: consecutive taps differ by 1 px, exp(-a (s+1)^2) = exp(-a s^2) exp(-a (2 s + 1)),
     // so two exp() per axis instead of one per tap (this is the hot path of splatting).
     // Pixel p has centre p + 0.5 and is reached when |p + 0.5 - u| < radius.
-    // start: sets `first` and the two exponents (false: far outside any image, no taps).
+    // gaussian_start: `first` and the two exponents (false: no taps);
+    // gaussian_finish: the taps from the two exponentials.
     bool gaussian_start(const Filter& f, double u, double* exponents) {
-        count = 0;
-        first = 0;
         exponents[0] = exponents[1] = 0;
-        if (!(std::fabs(u) < 1e9)) return false;  // a point near the camera plane: no taps
-        first = floor_int(u - 0.5 - f.radius) + 1;
+        if (!begin(f, u)) return false;
         const double a = 1.0 / (2 * f.sigma * f.sigma), s = first + 0.5 - u;
         exponents[0] = -a * s * s;
         exponents[1] = -a * (2 * s + 1);
@@ -148,10 +156,7 @@ struct FilterTaps {
             gaussian_finish(f, u, y);
             return;
         }
-        count = 0;
-        first = 0;
-        if (!(std::fabs(u) < 1e9)) return;  // far outside any image (a point near the camera plane): no taps
-        first = floor_int(u - 0.5 - f.radius) + 1;
+        if (!begin(f, u)) return;
         for (int p = first; p + 0.5 - u < f.radius && count < kMax; ++p, ++count) {
             double wi, dwi;
             f.eval(p + 0.5 - u, wi, dwi);
