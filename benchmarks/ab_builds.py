@@ -28,10 +28,9 @@ import numpy as np
 import torch
 
 import torchigd
-from common import HERE, SPOT
+from common import HERE, scaled_bunny_scene, spot_scene
 
 ROOT = os.path.dirname(HERE)
-BUNNY = os.path.join(ROOT, "examples", "data", "bunny.obj")
 
 
 def build_base(rev: str, scratch: str) -> str:
@@ -62,21 +61,7 @@ def build_base(rev: str, scratch: str) -> str:
 
 def scene(pkg, name, size):
     """The speed benchmarks' bunny x10 or Spot (textured, smooth), built with package `pkg`."""
-    if name == "bunny":
-        base = pkg.Mesh.load(BUNNY)
-        lo, hi = base.bounds()
-        mesh = pkg.Mesh((base.vertices - (lo + hi) / 2) * 10.0, base.faces, albedo=(0.8, 0.75, 0.7))
-        direction, light_dir = (0.0, 0.0, 1.0), (1.0, 2.0, 3.0)
-    else:
-        mesh = pkg.Mesh.load(os.path.join(SPOT, "spot_triangulated.obj"), texture=os.path.join(SPOT, "spot_texture.png"),
-                             smooth=True)
-        direction, light_dir = (0.9, 0.45, -1.4), (-1.0, 1.5, -1.5)
-    lo, hi = mesh.bounds()
-    centre, diag = (lo + hi) / 2, float(np.linalg.norm(hi - lo))
-    d = np.asarray(direction) / np.linalg.norm(direction)
-    cam = pkg.Camera.look_at(eye=centre + 2.2 * diag * d, target=centre, fov=30.0, width=size, height=size)
-    light = pkg.PointLight(centre + diag * np.asarray(light_dir), 20.0 * diag * diag)
-    return mesh, cam, [light]
+    return {"bunny": scaled_bunny_scene, "spot": spot_scene}[name](size, lib=pkg)[:3]
 
 
 def render_and_grad(pkg, mesh, cam, lights, terms, spp=16, dtype=torch.float32):

@@ -13,11 +13,14 @@ sys.path.insert(0, os.path.join(HERE, "..", "examples"))
 from render_bunny import bunny_scene  # noqa: E402
 
 
-def framed_scene(mesh, size, direction=(0.0, 0.0, 1.0), light_direction=(1.0, 2.0, 3.0)):
+def framed_scene(mesh, size, direction=(0.0, 0.0, 1.0), light_direction=(1.0, 2.0, 3.0), lib=None):
     """The benchmarks' framing: a camera 2.2 mesh sizes from the mesh's centre along `direction`
     (fov 30), one point light 3.7 sizes away along `light_direction`. Returns the camera, the
-    lights and a dict describing them (for other renderers)."""
+    lights and a dict describing them (for other renderers). `lib`: the torchigd package to
+    build them with (default torchigd; ab_builds.py passes another build's)."""
     import torchigd
+
+    torchigd = lib or torchigd
 
     lo, hi = mesh.bounds()
     centre, diag = (lo + hi) / 2, float(np.linalg.norm(hi - lo))
@@ -31,38 +34,41 @@ def framed_scene(mesh, size, direction=(0.0, 0.0, 1.0), light_direction=(1.0, 2.
     return cam, [light], desc
 
 
-def scaled_bunny_scene(size=256):
+def scaled_bunny_scene(size=256, lib=None):
     """The issue's benchmark scene: the bundled bunny centred and scaled x10,
     a camera 2.2 sizes away on +z (fov 30), one point light. Returns the mesh,
-    camera, lights and a dict describing them (for other renderers)."""
+    camera, lights and a dict describing them (for other renderers); `lib` as in framed_scene."""
     import torchigd
 
-    base, _, _ = bunny_scene(size)
+    lib = lib or torchigd
+    base = lib.Mesh.load(BUNNY)
     lo, hi = base.bounds()
     vertices = (base.vertices - (lo + hi) / 2) * 10.0
-    mesh = torchigd.Mesh(vertices, base.faces, albedo=(0.8, 0.75, 0.7))
-    cam, lights, desc = framed_scene(mesh, size)
+    mesh = lib.Mesh(vertices, base.faces, albedo=(0.8, 0.75, 0.7))
+    cam, lights, desc = framed_scene(mesh, size, lib=lib)
     desc["albedo"] = (0.8, 0.75, 0.7)
     return mesh, cam, lights, desc
 
 
 SPOT = os.path.join(HERE, "..", "examples", "data", "spot")
+BUNNY = os.path.join(HERE, "..", "examples", "data", "bunny.obj")
 FANDISK = os.path.join(HERE, "data", "fandisk.obj")
 FANDISK_URL = "https://raw.githubusercontent.com/alecjacobson/common-3d-test-models/master/data/fandisk.obj"
 
 
-def spot_mesh(texture=True, smooth=True):
-    """Keenan Crane's Spot (public domain, bundled in examples/data/spot)."""
+def spot_mesh(texture=True, smooth=True, lib=None):
+    """Keenan Crane's Spot (public domain, bundled in examples/data/spot); `lib` as in framed_scene."""
     import torchigd
 
-    return torchigd.Mesh.load(os.path.join(SPOT, "spot_triangulated.obj"),
+    return (lib or torchigd).Mesh.load(os.path.join(SPOT, "spot_triangulated.obj"),
                               texture=os.path.join(SPOT, "spot_texture.png") if texture else None, smooth=smooth)
 
 
-def spot_scene(size=256, texture=True, smooth=True):
+def spot_scene(size=256, texture=True, smooth=True, lib=None):
     """Spot seen from the front-left, one point light (the speed benchmarks' second mesh)."""
-    mesh = spot_mesh(texture, smooth)
-    cam, lights, desc = framed_scene(mesh, size, direction=(0.9, 0.45, -1.4), light_direction=(-1.0, 1.5, -1.5))
+    mesh = spot_mesh(texture, smooth, lib)
+    cam, lights, desc = framed_scene(mesh, size, direction=(0.9, 0.45, -1.4), light_direction=(-1.0, 1.5, -1.5),
+                                     lib=lib)
     return mesh, cam, lights, desc
 
 
