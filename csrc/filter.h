@@ -20,32 +20,37 @@ inline int floor_int(double x) {
 // (Cody-Waite, ln2 in two parts), exp(r) by its Taylor series to degree 11
 // (truncation below 2e-16), times 2^n built in the exponent bits. A sample's
 // Gaussian taps need four: fast_exp_n<4> evaluates them together.
+inline double fast_exp_lane(double x) {
+    const double t = x * 1.4426950408889634;
+    // round to nearest in integer arithmetic: std::nearbyint is a libm call on baseline x86-64
+    const int64_t ni = static_cast<int64_t>(t + (t >= 0 ? 0.5 : -0.5));
+    const double n = static_cast<double>(ni);
+    const double r = (x - n * 0.693147180369123816490) - n * 1.90821492927058770002e-10;
+    double p = 1.0 / 39916800.0;
+    p = p * r + 1.0 / 3628800.0;
+    p = p * r + 1.0 / 362880.0;
+    p = p * r + 1.0 / 40320.0;
+    p = p * r + 1.0 / 5040.0;
+    p = p * r + 1.0 / 720.0;
+    p = p * r + 1.0 / 120.0;
+    p = p * r + 1.0 / 24.0;
+    p = p * r + 1.0 / 6.0;
+    p = p * r + 0.5;
+    p = p * r + 1.0;
+    p = p * r + 1.0;
+    const int64_t bits = (ni + 1023) << 52;
+    double scale;
+    std::memcpy(&scale, &bits, sizeof(scale));
+    return p * scale;
+}
+
+// N (or n) at once, branch-free: the compiler evaluates the polynomials in SIMD lanes
 template <int N>
 inline void fast_exp_n(const double* x, double* y) {
-    // N at once, branch-free: the compiler evaluates the N polynomials in SIMD lanes
-    for (int i = 0; i < N; ++i) {
-        const double t = x[i] * 1.4426950408889634;
-        // round to nearest in integer arithmetic: std::nearbyint is a libm call on baseline x86-64
-        const int64_t ni = static_cast<int64_t>(t + (t >= 0 ? 0.5 : -0.5));
-        const double n = static_cast<double>(ni);
-        const double r = (x[i] - n * 0.693147180369123816490) - n * 1.90821492927058770002e-10;
-        double p = 1.0 / 39916800.0;
-        p = p * r + 1.0 / 3628800.0;
-        p = p * r + 1.0 / 362880.0;
-        p = p * r + 1.0 / 40320.0;
-        p = p * r + 1.0 / 5040.0;
-        p = p * r + 1.0 / 720.0;
-        p = p * r + 1.0 / 120.0;
-        p = p * r + 1.0 / 24.0;
-        p = p * r + 1.0 / 6.0;
-        p = p * r + 0.5;
-        p = p * r + 1.0;
-        p = p * r + 1.0;
-        const int64_t bits = (ni + 1023) << 52;
-        double scale;
-        std::memcpy(&scale, &bits, sizeof(scale));
-        y[i] = p * scale;
-    }
+    for (int i = 0; i < N; ++i) y[i] = fast_exp_lane(x[i]);
+}
+inline void fast_exp_array(const double* x, double* y, int n) {
+    for (int i = 0; i < n; ++i) y[i] = fast_exp_lane(x[i]);
 }
 
 inline double fast_exp(double x) {

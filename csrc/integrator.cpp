@@ -287,13 +287,17 @@ void Integrator::for_each_packet(int band, PacketFn&& fn) const {
         for (int py = y0; py < y1; ++py)
             for (int px = x0; px < x1; ++px) {
                 const PixelShift shift = pixel_shift(s_.seed, key(px, py));
-                for (int s = 0; s < s_.spp; ++s) {
-                    double ox, oy;
-                    pixel_sample(shift, static_cast<uint32_t>(s), s_.pattern, ox, oy);
-                    us[lanes] = px + ox;
-                    vs[lanes] = py + oy;
-                    valid[lanes] = -1;
-                    if (++lanes == 16) {
+                for (int s = 0; s < s_.spp;) {
+                    const int n = std::min(16 - lanes, s_.spp - s);
+                    pixel_samples(shift, static_cast<uint32_t>(s), n, s_.pattern, us + lanes, vs + lanes);
+                    for (int i = lanes; i < lanes + n; ++i) {
+                        us[i] += px;
+                        vs[i] += py;
+                        valid[i] = -1;
+                    }
+                    s += n;
+                    lanes += n;
+                    if (lanes == 16) {
                         fn(valid, us, vs);
                         lanes = 0;
                     }
@@ -380,6 +384,7 @@ void Integrator::image(const Poll& poll, SampleCache* keep, ImageOut out) const 
             const Task t{k / (nb * V), (k / nb) % V, k % nb};
             const SampleContext c = context(t.b, t.v);
             HitList hits;
+            PixelTiles tiles(s_.filter, C);
             bool keeping = keep != nullptr;
             trace_band<false>(
                 t,
@@ -394,11 +399,12 @@ void Integrator::image(const Poll& poll, SampleCache* keep, ImageOut out) const 
                     }
                     if (keeping) hits.push_back(r);
                     if (out.ids) note_id(t, u, v, r.mesh, static_cast<int32_t>(r.face));
-                    splat_primal(evaluate_sample(r, c, true, false, traced), c, w, strip);
+                    splat_primal(evaluate_sample(r, c, true, false, traced), c, w, tiles, strip);
                 },
                 [&](int, double u, double v) {
                     if (out.ids) note_id(t, u, v, -1, -1);
                 });
+            tiles.flush_all(strip);
             if (keeping) keep->keep(k, std::move(hits));
         },
         poll, out.f64, out.f32);
@@ -580,6 +586,7 @@ namespace {
 // shade(): records in chunks of kRecordChunk (per view, in band order);
 // samples moved away from their traced pose may land anywhere, so each
 // chunk's strip spans the rows its moved samples reach (a first pass finds them).
+// splat(first, end, context, weight, strip) splats one chunk's records.
 template <class Splat>
 std::vector<double> shade_splat(const MeshList& meshes, const std::vector<std::vector<HitRecord>>& recs,
                                 const Settings& s, const ParamSet& p, const Appearance& look, int stride,
@@ -634,7 +641,7 @@ std::vector<double> shade_splat(const MeshList& meshes, const std::vector<std::v
         [&](int k, const ImageView& strip) {
             const Chunk& ch = chunks[order[k]];
             const SampleContext c(s, p, look, meshes, ch.view);
-            for (size_t i = ch.lo; i < ch.hi; ++i) splat(recs[ch.view][i], c, w, strip);
+            splat(recs[ch.view].data() + ch.lo, recs[ch.view].data() + ch.hi, c, w, strip);
         },
         poll, img.data(), nullptr);
     return img;
@@ -651,8 +658,10 @@ std::vector<double> shade_image(const MeshList& meshes, const std::vector<std::v
             for (int ch = 0; ch < C; ++ch) px[ch] = c.background(ch);
         },
         poll,
-        [&](const HitRecord& r, const SampleContext& c, double w, const ImageView& strip) {
-            splat_primal(evaluate_sample(r, c, false), c, w, strip);
+        [&](const HitRecord* r, const HitRecord* end, const SampleContext& c, double w, const ImageView& strip) {
+            PixelTiles tiles(s.filter, C);
+            for (; r != end; ++r) splat_primal(evaluate_sample(*r, c, false), c, w, tiles, strip);
+            tiles.flush_all(strip);
         });
 }
 
@@ -678,8 +687,8 @@ std::vector<double> shade_tangent(const MeshList& meshes, const std::vector<std:
                     for (int ch = 0; ch < C; ++ch) px[k * C + ch] = (ch < 3 && s.channels.rgb == 0) ? dk[k].background[ch] : 0.0;
             },
             poll,
-            [&](const HitRecord& r, const SampleContext& c, double w, const ImageView& strip) {
-                splat_tangent(evaluate_sample(r, c, false), r, c, dk, lk, Kp, w, strip);
+            [&](const HitRecord* r, const HitRecord* end, const SampleContext& c, double w, const ImageView& strip) {
+                for (; r != end; ++r) splat_tangent(evaluate_sample(*r, c, false), *r, c, dk, lk, Kp, w, strip);
             });
         const size_t pixels = static_cast<size_t>(V) * s.width * s.height;
         for (int k = 0; k < Kp; ++k)

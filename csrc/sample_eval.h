@@ -22,6 +22,7 @@
 #include "params.h"
 #include "point_motion.h"
 #include "shading.h"
+#include "splat.h"
 
 namespace tigd {
 
@@ -159,121 +160,15 @@ inline SampleEval evaluate_sample(const HitRecord& r, const SampleContext& c, bo
     return e;
 }
 
-// Filter taps of a sample in both image axes.
-struct Footprint {
-    FilterTaps x, y;
-    Footprint(const Filter& f, double u, double v) {
-        if (f.kind != FilterKind::Gaussian) {
-            x.compute(f, u);
-            y.compute(f, v);
-            return;
-        }
-        double in[4], out[4];  // both axes' exponentials in one 4-wide exp
-        const bool ox = x.gaussian_start(f, u, in), oy = y.gaussian_start(f, v, in + 2);
-        fast_exp_n<4>(in, out);
-        if (ox) x.gaussian_finish(f, u, out);
-        if (oy) y.gaussian_finish(f, v, out + 2);
-    }
-};
-
-// Rows [row0, row1) of an image of width `width` with `stride` values a
-// pixel (a whole image, or the private strip of one band of samples).
-struct ImageView {
-    double* data;
-    int width, row0, row1, stride;
-    double* pixel(int row, int col) const {
-        return data + static_cast<size_t>(stride) * (static_cast<size_t>(row - row0) * width + col);
-    }
-};
-
-// Calls f(row, col, w, dw/du, dw/dv) for every pixel of the footprint with
-// row in [row0, row1) and col in [0, width) (the tap ranges are clipped once).
-template <class F>
-inline void for_each_tap(const Footprint& fp, int row0, int row1, int width, F&& f) {
-    const int iy0 = std::max(0, row0 - fp.y.first), iy1 = std::min(fp.y.count, row1 - fp.y.first);
-    const int ix0 = std::max(0, -fp.x.first), ix1 = std::min(fp.x.count, width - fp.x.first);
-    for (int iy = iy0; iy < iy1; ++iy) {
-        const int row = fp.y.first + iy;
-        const double wy = fp.y.w[iy], dwy = fp.y.dw[iy];
-        for (int ix = ix0; ix < ix1; ++ix) f(row, fp.x.first + ix, wy * fp.x.w[ix], wy * fp.x.dw[ix], dwy * fp.x.w[ix]);
-    }
-}
-
-// Adds W_j * value[c] to every pixel j of `img` the filter reaches (img.stride values).
-inline void splat_values(const Footprint& fp, const double* value, const ImageView& img) {
-    const int iy0 = std::max(0, img.row0 - fp.y.first), iy1 = std::min(fp.y.count, img.row1 - fp.y.first);
-    const int ix0 = std::max(0, -fp.x.first), ix1 = std::min(fp.x.count, img.width - fp.x.first);
-    if (iy0 >= iy1 || ix0 >= ix1) return;
-    const int C = img.stride;
-    for (int iy = iy0; iy < iy1; ++iy) {
-        double* row = img.pixel(fp.y.first + iy, fp.x.first);
-        const double wy = fp.y.w[iy];
-        if (C == 3) {  // rgb alone, the common case: unrolled
-            const double v0 = wy * value[0], v1 = wy * value[1], v2 = wy * value[2];
-            for (int ix = ix0; ix < ix1; ++ix) {
-                double* px = row + 3 * ix;
-                const double wx = fp.x.w[ix];
-                px[0] += wx * v0;
-                px[1] += wx * v1;
-                px[2] += wx * v2;
-            }
-        } else {
-            for (int ix = ix0; ix < ix1; ++ix) {
-                double* px = row + C * ix;
-                const double w = wy * fp.x.w[ix];
-                for (int c = 0; c < C; ++c) px[c] += w * value[c];
-            }
-        }
-    }
-}
-
-// G_c = sum_j grad[j, c] W_j and, when wanted, its derivatives along u and v.
-struct Gathered {
-    double G[Channels::kMax] = {}, Gu[Channels::kMax] = {}, Gv[Channels::kMax] = {};
-};
-inline Gathered gather(const Footprint& fp, const double* grad_image, int width, int height, int C, bool slopes) {
-    Gathered out;
-    const int iy0 = std::max(0, -fp.y.first), iy1 = std::min(fp.y.count, height - fp.y.first);
-    const int ix0 = std::max(0, -fp.x.first), ix1 = std::min(fp.x.count, width - fp.x.first);
-    if (C == 3) {  // rgb alone: the sums stay in registers
-        double g0 = 0, g1 = 0, g2 = 0, u0 = 0, u1 = 0, u2 = 0, v0 = 0, v1 = 0, v2 = 0;
-        for (int iy = iy0; iy < iy1; ++iy) {
-            const double* row = grad_image + 3 * (static_cast<size_t>(fp.y.first + iy) * width + fp.x.first);
-            const double wy = fp.y.w[iy], dwy = fp.y.dw[iy];
-            double r0 = 0, r1 = 0, r2 = 0, q0 = 0, q1 = 0, q2 = 0;  // sum_x g w_x, sum_x g dw_x
-            for (int ix = ix0; ix < ix1; ++ix) {
-                const double* g = row + 3 * ix;
-                const double wx = fp.x.w[ix], dwx = fp.x.dw[ix];
-                r0 += g[0] * wx; r1 += g[1] * wx; r2 += g[2] * wx;
-                q0 += g[0] * dwx; q1 += g[1] * dwx; q2 += g[2] * dwx;
-            }
-            g0 += wy * r0; g1 += wy * r1; g2 += wy * r2;
-            u0 += wy * q0; u1 += wy * q1; u2 += wy * q2;
-            v0 += dwy * r0; v1 += dwy * r1; v2 += dwy * r2;
-        }
-        out.G[0] = g0; out.G[1] = g1; out.G[2] = g2;
-        if (slopes) {
-            out.Gu[0] = u0; out.Gu[1] = u1; out.Gu[2] = u2;
-            out.Gv[0] = v0; out.Gv[1] = v1; out.Gv[2] = v2;
-        }
-        return out;
-    }
-    for_each_tap(fp, 0, height, width, [&](int row, int col, double w, double wu, double wv) {
-        const double* g = grad_image + static_cast<size_t>(C) * (static_cast<size_t>(row) * width + col);
-        for (int c = 0; c < C; ++c) {
-            out.G[c] += g[c] * w;
-            if (slopes) { out.Gu[c] += g[c] * wu; out.Gv[c] += g[c] * wv; }
-        }
-    });
-    return out;
-}
-
-inline void splat_primal(const SampleEval& e, const SampleContext& c, double weight, const ImageView& img) {
+// The forward splat: W_j (value_c - b_c) J_A / J_A0 / spp into the pixels the
+// filter reaches, through the tiles that sum a pixel's samples (flushed by the caller).
+inline void splat_primal(const SampleEval& e, const SampleContext& c, double weight, PixelTiles& tiles,
+                         const ImageView& img) {
     if (!e.valid) return;
     double value[Channels::kMax];
     const double k = weight * e.jr;
     for (int ch = 0; ch < img.stride; ++ch) value[ch] = k * (e.value[ch] - c.background(ch));
-    splat_values(Footprint(c.s.filter, e.proj.u, e.proj.v), value, img);
+    tiles.add(e.proj.u, e.proj.v, value, img);
 }
 
 // Gradients of the arrays behind textures and vertex colours: one band's

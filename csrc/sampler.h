@@ -39,15 +39,18 @@ enum class PixelPattern : int { Lattice = 0, Mirrored = 1 };  // torchigd defaul
 
 inline void pixel_sample(const PixelShift& shift, uint32_t s, PixelPattern pattern, double& ox, double& oy) {
     constexpr double a1 = 0.7548776662466927, a2 = 0.5698402909980532;
-    const uint32_t point = pattern == PixelPattern::Mirrored ? s >> 2 : s;
+    const bool mirrored = pattern == PixelPattern::Mirrored;
+    const uint32_t point = mirrored ? s >> 2 : s, member = mirrored ? s & 3u : 0u;
     const double fx = shift.x + a1 * point, fy = shift.y + a2 * point;
-    ox = fx - static_cast<double>(static_cast<int64_t>(fx));  // fx >= 0: truncation is floor
-    oy = fy - static_cast<double>(static_cast<int64_t>(fy));
-    if (pattern == PixelPattern::Mirrored) {
-        const uint32_t member = s & 3u;
-        if (member == 1 || member == 2) ox = 1.0 - ox;
-        if (member == 1 || member == 3) oy = 1.0 - oy;
-    }
+    const double x = fx - static_cast<double>(static_cast<int64_t>(fx));  // fx >= 0: truncation is floor
+    const double y = fy - static_cast<double>(static_cast<int64_t>(fy));
+    ox = (member == 1 || member == 2) ? 1.0 - x : x;  // selects, no branches: pixel_samples vectorises
+    oy = (member == 1 || member == 3) ? 1.0 - y : y;
+}
+
+// Samples s0 .. s0 + n - 1 of one pixel (its offsets in ox, oy), in SIMD lanes.
+inline void pixel_samples(const PixelShift& shift, uint32_t s0, int n, PixelPattern pattern, double* ox, double* oy) {
+    for (int i = 0; i < n; ++i) pixel_sample(shift, s0 + static_cast<uint32_t>(i), pattern, ox[i], oy[i]);
 }
 
 }  // namespace tigd

@@ -1,0 +1,272 @@
+// Filter footprints and image access: where a sample's value lands (the
+// forward splat), and what a sample sees of an image gradient (the reverse
+// gather). The weights W_j are those of filter.h; sample_eval.h decides the
+// values.
+#pragma once
+#include <algorithm>
+#include <cmath>
+#include <cstring>
+#include <stdexcept>
+
+#include "filter.h"
+#include "params.h"
+
+namespace tigd {
+
+// Filter taps of a sample in both image axes.
+struct Footprint {
+    FilterTaps x, y;
+    Footprint(const Filter& f, double u, double v) {
+        if (f.kind != FilterKind::Gaussian) {
+            x.compute(f, u);
+            y.compute(f, v);
+            return;
+        }
+        double in[4], out[4];  // both axes' exponentials in one 4-wide exp
+        const bool ox = x.gaussian_start(f, u, in), oy = y.gaussian_start(f, v, in + 2);
+        fast_exp_n<4>(in, out);
+        if (ox) x.gaussian_finish(f, u, out);
+        if (oy) y.gaussian_finish(f, v, out + 2);
+    }
+};
+
+// Rows [row0, row1) of an image of width `width` with `stride` values a
+// pixel (a whole image, or the private strip of one band of samples).
+struct ImageView {
+    double* data;
+    int width, row0, row1, stride;
+    double* pixel(int row, int col) const {
+        return data + static_cast<size_t>(stride) * (static_cast<size_t>(row - row0) * width + col);
+    }
+};
+
+// Calls f(row, col, w, dw/du, dw/dv) for every pixel of the footprint with
+// row in [row0, row1) and col in [0, width) (the tap ranges are clipped once).
+template <class F>
+inline void for_each_tap(const Footprint& fp, int row0, int row1, int width, F&& f) {
+    const int iy0 = std::max(0, row0 - fp.y.first), iy1 = std::min(fp.y.count, row1 - fp.y.first);
+    const int ix0 = std::max(0, -fp.x.first), ix1 = std::min(fp.x.count, width - fp.x.first);
+    for (int iy = iy0; iy < iy1; ++iy) {
+        const int row = fp.y.first + iy;
+        const double wy = fp.y.w[iy], dwy = fp.y.dw[iy];
+        for (int ix = ix0; ix < ix1; ++ix) f(row, fp.x.first + ix, wy * fp.x.w[ix], wy * fp.x.dw[ix], dwy * fp.x.w[ix]);
+    }
+}
+
+// Adds W_j * value[c] to every pixel j of `img` the filter reaches (img.stride values).
+inline void splat_values(const Footprint& fp, const double* value, const ImageView& img) {
+    const int iy0 = std::max(0, img.row0 - fp.y.first), iy1 = std::min(fp.y.count, img.row1 - fp.y.first);
+    const int ix0 = std::max(0, -fp.x.first), ix1 = std::min(fp.x.count, img.width - fp.x.first);
+    if (iy0 >= iy1 || ix0 >= ix1) return;
+    const int C = img.stride;
+    for (int iy = iy0; iy < iy1; ++iy) {
+        double* row = img.pixel(fp.y.first + iy, fp.x.first);
+        const double wy = fp.y.w[iy];
+        if (C == 3) {  // rgb alone, the common case: unrolled
+            const double v0 = wy * value[0], v1 = wy * value[1], v2 = wy * value[2];
+            for (int ix = ix0; ix < ix1; ++ix) {
+                double* px = row + 3 * ix;
+                const double wx = fp.x.w[ix];
+                px[0] += wx * v0;
+                px[1] += wx * v1;
+                px[2] += wx * v2;
+            }
+        } else {
+            for (int ix = ix0; ix < ix1; ++ix) {
+                double* px = row + C * ix;
+                const double w = wy * fp.x.w[ix];
+                for (int c = 0; c < C; ++c) px[c] += w * value[c];
+            }
+        }
+    }
+}
+
+// G_c = sum_j grad[j, c] W_j and, when wanted, its derivatives along u and v.
+struct Gathered {
+    double G[Channels::kMax] = {}, Gu[Channels::kMax] = {}, Gv[Channels::kMax] = {};
+};
+inline Gathered gather(const Footprint& fp, const double* grad_image, int width, int height, int C, bool slopes) {
+    Gathered out;
+    const int iy0 = std::max(0, -fp.y.first), iy1 = std::min(fp.y.count, height - fp.y.first);
+    const int ix0 = std::max(0, -fp.x.first), ix1 = std::min(fp.x.count, width - fp.x.first);
+    if (C == 3) {  // rgb alone: the sums stay in registers
+        double g0 = 0, g1 = 0, g2 = 0, u0 = 0, u1 = 0, u2 = 0, v0 = 0, v1 = 0, v2 = 0;
+        for (int iy = iy0; iy < iy1; ++iy) {
+            const double* row = grad_image + 3 * (static_cast<size_t>(fp.y.first + iy) * width + fp.x.first);
+            const double wy = fp.y.w[iy], dwy = fp.y.dw[iy];
+            double r0 = 0, r1 = 0, r2 = 0, q0 = 0, q1 = 0, q2 = 0;  // sum_x g w_x, sum_x g dw_x
+            for (int ix = ix0; ix < ix1; ++ix) {
+                const double* g = row + 3 * ix;
+                const double wx = fp.x.w[ix], dwx = fp.x.dw[ix];
+                r0 += g[0] * wx; r1 += g[1] * wx; r2 += g[2] * wx;
+                q0 += g[0] * dwx; q1 += g[1] * dwx; q2 += g[2] * dwx;
+            }
+            g0 += wy * r0; g1 += wy * r1; g2 += wy * r2;
+            u0 += wy * q0; u1 += wy * q1; u2 += wy * q2;
+            v0 += dwy * r0; v1 += dwy * r1; v2 += dwy * r2;
+        }
+        out.G[0] = g0; out.G[1] = g1; out.G[2] = g2;
+        if (slopes) {
+            out.Gu[0] = u0; out.Gu[1] = u1; out.Gu[2] = u2;
+            out.Gv[0] = v0; out.Gv[1] = v1; out.Gv[2] = v2;
+        }
+        return out;
+    }
+    for_each_tap(fp, 0, height, width, [&](int row, int col, double w, double wu, double wv) {
+        const double* g = grad_image + static_cast<size_t>(C) * (static_cast<size_t>(row) * width + col);
+        for (int c = 0; c < C; ++c) {
+            out.G[c] += g[c] * w;
+            if (slopes) { out.Gu[c] += g[c] * wu; out.Gv[c] += g[c] * wv; }
+        }
+    });
+    return out;
+}
+
+// The forward splat of many samples, summed per pixel before the image is
+// touched. Every sample inside pixel (px, py) reaches only the pixels of its
+// window, (2b+1)^2 of them around it (b = Filter::band()), so the samples a
+// pixel gets in a row (16 to a packet at spp >= 16; below that, spp of them,
+// a packet apart) share one tile: their taps are computed together (SIMD
+// across the samples), their W_j * value summed in the tile, and the tile
+// added to the image once. Sixteen slots, one per pixel of a 4x4 block (the
+// packets of spp < 16), collect pixels in parallel. Sums run in sample order:
+// the same image on any thread count.
+class PixelTiles {
+  public:
+    static constexpr int kRun = 16;    // samples a slot holds before it is added
+    static constexpr int kWindow = 5;  // 2b+1 for the widest filter (Gaussian, radius 2)
+    static constexpr int kPStride = 56;  // >= kWindow * Channels::kMax, rows 64-byte aligned
+
+    PixelTiles(const Filter& f, int channels) : f_(f), C_(channels), b_(f.band()) {
+        if (2 * b_ + 1 > kWindow || channels > Channels::kMax) throw std::logic_error("PixelTiles: window too wide");
+    }
+    // value: the sample's C values (already weighted), splatted at (u, v).
+    void add(double u, double v, const double* value, const ImageView& img) {
+        if (!(std::fabs(u) < 1e9) || !(std::fabs(v) < 1e9)) return;  // reaches no pixel (as FilterTaps::begin)
+        const int px = floor_int(u), py = floor_int(v);
+        Slot& s = slot_[(px & 3) | (py & 3) << 2];
+        if (s.n && (s.px != px || s.py != py || s.n == kRun)) flush(s, img);
+        s.px = px;
+        s.py = py;
+        s.u[s.n] = u;
+        s.v[s.n] = v;
+        std::copy(value, value + C_, s.value + s.n * C_);
+        ++s.n;
+    }
+    // Adds what the slots still hold (before the image is read).
+    void flush_all(const ImageView& img) {
+        for (Slot& s : slot_)
+            if (s.n) flush(s, img);
+    }
+
+  private:
+    struct Slot {
+        int n = 0, px = 0, py = 0;
+        double u[kRun], v[kRun];
+        double value[kRun * Channels::kMax];  // C values a sample
+    };
+
+    // w[t][i]: the weight of sample i (at u[i]) in pixel x0 + t, t < 2b+1.
+    void window_weights(int x0, const double* u, int n, double (*w)[kRun]) const {
+        const Filter& f = f_;
+        const int nw = 2 * b_ + 1;
+        if (f.kind != FilterKind::Gaussian) {
+            for (int t = 0; t < nw; ++t)
+                for (int i = 0; i < n; ++i) {
+                    double dw;
+                    f.eval(x0 + t + 0.5 - u[i], w[t][i], dw);
+                }
+            return;
+        }
+        // FilterTaps::gaussian_finish's recurrence, from the window's first pixel, all samples at once
+        const double a = 1.0 / (2 * f.sigma * f.sigma);
+        alignas(64) double s[kRun], x[2 * kRun], y[2 * kRun];
+        for (int i = 0; i < n; ++i) {
+            s[i] = x0 + 0.5 - u[i];
+            x[i] = -a * s[i] * s[i];
+            x[n + i] = -a * (2 * s[i] + 1);
+        }
+        fast_exp_array(x, y, 2 * n);
+        double* e = y;
+        double* c = y + n;
+        for (int t = 0; t < nw; ++t)
+            for (int i = 0; i < n; ++i) {
+                w[t][i] = (s[i] > -f.radius && s[i] < f.radius) ? f.norm * (e[i] - f.tail) : 0.0;
+                e[i] *= c[i];
+                c[i] *= f.step;
+                s[i] += 1.0;
+            }
+    }
+
+    void flush(Slot& s, const ImageView& img) {
+        const int n = s.n, nw = 2 * b_ + 1, C = C_, x0 = s.px - b_, y0 = s.py - b_;
+        s.n = 0;
+        // the window's rows and columns inside the view
+        const int r0 = std::max(0, img.row0 - y0), r1 = std::min(nw, img.row1 - y0);
+        const int c0 = std::max(0, -x0), c1 = std::min(nw, img.width - x0);
+        if (r0 >= r1 || c0 >= c1) return;
+        alignas(64) double wx[kWindow][kRun], wy[kWindow][kRun];
+        window_weights(x0, s.u, n, wx);
+        window_weights(y0, s.v, n, wy);
+        // P[i][j C + ch] = w_x,j(i) value_ch(i); the tile's row r is sum_i w_y,r(i) P[i]
+        const int Q = (c1 - c0) * C;
+        alignas(64) double P[kRun][kPStride];
+        if (C == 3) {
+            fill_products<3>(n, c0, c1, wx, s.value, P);
+            for (int i = 0; i < n; ++i) P[i][15] = 0.0;  // add_row<16>'s padding
+        } else {
+            fill_products<0>(n, c0, c1, wx, s.value, P, C);
+        }
+        for (int r = r0; r < r1; ++r) {
+            double* dst = img.pixel(y0 + r, x0 + c0);
+            if (Q == 15) {  // rgb, the whole window: the row's 16 sums (one padding) in vector registers
+                add_row<16>(n, wy[r], P, 15, dst);
+            } else {
+                add_row<0>(n, wy[r], P, Q, dst);
+            }
+        }
+    }
+
+    // P[i][(j - c0) C + ch] = wx[j][i] value[i C + ch] (C fixed at compile time when kC > 0).
+    template <int kC>
+    static void fill_products(int n, int c0, int c1, const double (*wx)[kRun], const double* value,
+                              double (*P)[kPStride], int C = kC) {
+        if (kC > 0) C = kC;
+        for (int i = 0; i < n; ++i) {
+            const double* v = value + i * C;
+            double* out = P[i];
+            for (int j = c0; j < c1; ++j, out += C)
+                for (int ch = 0; ch < C; ++ch) out[ch] = wx[j][i] * v[ch];
+        }
+    }
+
+    // dst[q] += sum_i w[i] P[i][q], q < Q; kQ > 0: over kQ >= Q columns (a multiple of 4) in
+    // 4-wide vectors that stay in registers.
+    template <int kQ>
+    static void add_row(int n, const double* w, const double (*P)[kPStride], int Q, double* dst) {
+        if (kQ == 0) {
+            double acc[kPStride] = {};
+            for (int i = 0; i < n; ++i)
+                for (int q = 0; q < Q; ++q) acc[q] += w[i] * P[i][q];
+            for (int q = 0; q < Q; ++q) dst[q] += acc[q];
+            return;
+        }
+        typedef double v4d __attribute__((vector_size(32)));
+        constexpr int kV = kQ > 0 ? kQ / 4 : 1;
+        v4d acc[kV];
+        for (int k = 0; k < kV; ++k) acc[k] = v4d{0, 0, 0, 0};
+        for (int i = 0; i < n; ++i) {
+            const v4d* row = reinterpret_cast<const v4d*>(P[i]);
+            for (int k = 0; k < kV; ++k) acc[k] += w[i] * row[k];
+        }
+        double out[4 * kV];
+        std::memcpy(out, acc, sizeof(out));
+        for (int q = 0; q < Q; ++q) dst[q] += out[q];
+    }
+
+    const Filter& f_;
+    int C_, b_;
+    Slot slot_[16];
+};
+
+}  // namespace tigd
