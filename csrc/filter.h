@@ -68,6 +68,7 @@ struct Filter {
     double tail = 0.0;   // gaussian value at the radius, subtracted so w is continuous
     double norm = 1.0;   // 1 / integral of the 1D profile
     double step = 0.0;   // gaussian: exp(-1 / sigma^2), the ratio of consecutive taps' ratios
+    double a = 0.0;      // gaussian: 1 / (2 sigma^2), once (a division per tap is as slow as the tap)
 
     static Filter make(int kind_id) {
         Filter f;
@@ -80,6 +81,7 @@ struct Filter {
                 f.sigma = 0.5;
                 f.tail = std::exp(-f.radius * f.radius / (2 * f.sigma * f.sigma));
                 f.step = std::exp(-1.0 / (f.sigma * f.sigma));
+                f.a = 1.0 / (2 * f.sigma * f.sigma);
                 const double integral = f.sigma * std::sqrt(2 * M_PI) * std::erf(f.radius / (f.sigma * std::sqrt(2.0))) -
                                         2 * f.radius * f.tail;
                 f.norm = 1.0 / integral;
@@ -137,13 +139,13 @@ struct FilterTaps {
     bool gaussian_start(const Filter& f, double u, double* exponents) {
         exponents[0] = exponents[1] = 0;
         if (!begin(f, u)) return false;
-        const double a = 1.0 / (2 * f.sigma * f.sigma), s = first + 0.5 - u;
+        const double a = f.a, s = first + 0.5 - u;
         exponents[0] = -a * s * s;
         exponents[1] = -a * (2 * s + 1);
         return true;
     }
     void gaussian_finish(const Filter& f, double u, const double* e_c) {
-        const double a = 1.0 / (2 * f.sigma * f.sigma), step = f.step;
+        const double a = f.a, step = f.step;
         double s = first + 0.5 - u, e = e_c[0], c = e_c[1];
         for (; s < f.radius && count < kMax; s += 1.0, ++count) {
             w[count] = s > -f.radius ? f.norm * (e - f.tail) : 0.0;

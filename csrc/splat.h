@@ -179,7 +179,7 @@ class PixelTiles {
             return;
         }
         // FilterTaps::gaussian_finish's recurrence, from the window's first pixel, all samples at once
-        const double a = 1.0 / (2 * f.sigma * f.sigma);
+        const double a = f.a;
         alignas(64) double s[kRun], x[2 * kRun], y[2 * kRun];
         for (int i = 0; i < n; ++i) {
             s[i] = x0 + 0.5 - u[i];
