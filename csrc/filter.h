@@ -19,7 +19,8 @@ inline int floor_int(double x) {
 // faster (no errno, no special cases): x = n ln2 + r with |r| <= ln2 / 2
 // (Cody-Waite, ln2 in two parts), exp(r) by its Taylor series to degree 11
 // (truncation below 2e-16), times 2^n built in the exponent bits. A sample's
-// Gaussian taps need four: fast_exp_n<4> evaluates them together.
+// Gaussian taps need four: fast_exp_n<4> evaluates them together (a pixel's
+// run of 16 samples in splat.h: fast_exp_n<32> per axis).
 inline double fast_exp_lane(double x) {
     const double t = x * 1.4426950408889634;
     // round to nearest in integer arithmetic: std::nearbyint is a libm call on baseline x86-64
@@ -44,13 +45,10 @@ inline double fast_exp_lane(double x) {
     return p * scale;
 }
 
-// N (or n) at once, branch-free: the compiler evaluates the polynomials in SIMD lanes
+// N at once, branch-free: the compiler evaluates the polynomials in SIMD lanes
 template <int N>
 inline void fast_exp_n(const double* x, double* y) {
     for (int i = 0; i < N; ++i) y[i] = fast_exp_lane(x[i]);
-}
-inline void fast_exp_array(const double* x, double* y, int n) {
-    for (int i = 0; i < n; ++i) y[i] = fast_exp_lane(x[i]);
 }
 
 inline double fast_exp(double x) {

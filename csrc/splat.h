@@ -122,6 +122,50 @@ inline Gathered gather(const Footprint& fp, const double* grad_image, int width,
     return out;
 }
 
+// Filter weights of up to kWindowRun samples over one window of pixels, in
+// SIMD lanes (structure of arrays: w[t][i] is sample i's weight in pixel x0 + t).
+// Every sample inside pixel p reaches only the pixels p - b .. p + b (b =
+// Filter::band()): the window of 2b+1 <= kWindowMax pixels from x0 = p - b.
+constexpr int kWindowRun = 16, kWindowMax = 5;
+using WindowTaps = double[kWindowMax][kWindowRun];
+
+// w[t][i]: the weight of sample i < n (at u[i]) in pixel x0 + t, t < 2b+1. All
+// kWindowRun lanes are computed (fixed-length loops vectorise fully); lanes
+// past n repeat sample n - 1 and are not read.
+inline void window_taps(const Filter& f, int x0, const double* u_in, int n, WindowTaps& w) {
+    const int nw = 2 * f.band() + 1;
+    alignas(64) double u[kWindowRun];
+    for (int i = 0; i < kWindowRun; ++i) u[i] = u_in[i < n ? i : n - 1];
+    if (f.kind != FilterKind::Gaussian) {
+        for (int t = 0; t < nw; ++t)
+            for (int i = 0; i < n; ++i) {
+                double dw;
+                f.eval(x0 + t + 0.5 - u[i], w[t][i], dw);
+            }
+        return;
+    }
+    // FilterTaps::gaussian_finish's recurrence, from the window's first pixel, all samples at once
+    const double a = f.a, R = f.radius, norm = f.norm, tail = f.tail, step = f.step;
+    alignas(64) double s[kWindowRun], x[2 * kWindowRun], y[2 * kWindowRun];
+    for (int i = 0; i < kWindowRun; ++i) {
+        s[i] = x0 + 0.5 - u[i];
+        x[i] = -a * s[i] * s[i];
+        x[kWindowRun + i] = -a * (2 * s[i] + 1);
+    }
+    fast_exp_n<2 * kWindowRun>(x, y);
+    double* e = y;
+    double* c = y + kWindowRun;
+    for (int t = 0; t < nw; ++t) {
+        double* wt = w[t];
+        for (int i = 0; i < kWindowRun; ++i) {
+            wt[i] = (s[i] > -R && s[i] < R) ? norm * (e[i] - tail) : 0.0;
+            e[i] *= c[i];
+            c[i] *= step;
+            s[i] += 1.0;
+        }
+    }
+}
+
 // The forward splat of many samples, summed per pixel before the image is
 // touched. Every sample inside pixel (px, py) reaches only the pixels of its
 // window, (2b+1)^2 of them around it (b = Filter::band()), so the samples a
@@ -133,8 +177,8 @@ inline Gathered gather(const Footprint& fp, const double* grad_image, int width,
 // the same image on any thread count.
 class PixelTiles {
   public:
-    static constexpr int kRun = 16;    // samples a slot holds before it is added
-    static constexpr int kWindow = 5;  // 2b+1 for the widest filter (Gaussian, radius 2)
+    static constexpr int kRun = kWindowRun;  // samples a slot holds before it is added
+    static constexpr int kWindow = kWindowMax;
     static constexpr int kPStride = 56;  // >= kWindow * Channels::kMax, rows 64-byte aligned
 
     PixelTiles(const Filter& f, int channels) : f_(f), C_(channels), b_(f.band()) {
@@ -166,38 +210,6 @@ class PixelTiles {
         double value[kRun * Channels::kMax];  // C values a sample
     };
 
-    // w[t][i]: the weight of sample i (at u[i]) in pixel x0 + t, t < 2b+1.
-    void window_weights(int x0, const double* u, int n, double (*w)[kRun]) const {
-        const Filter& f = f_;
-        const int nw = 2 * b_ + 1;
-        if (f.kind != FilterKind::Gaussian) {
-            for (int t = 0; t < nw; ++t)
-                for (int i = 0; i < n; ++i) {
-                    double dw;
-                    f.eval(x0 + t + 0.5 - u[i], w[t][i], dw);
-                }
-            return;
-        }
-        // FilterTaps::gaussian_finish's recurrence, from the window's first pixel, all samples at once
-        const double a = f.a;
-        alignas(64) double s[kRun], x[2 * kRun], y[2 * kRun];
-        for (int i = 0; i < n; ++i) {
-            s[i] = x0 + 0.5 - u[i];
-            x[i] = -a * s[i] * s[i];
-            x[n + i] = -a * (2 * s[i] + 1);
-        }
-        fast_exp_array(x, y, 2 * n);
-        double* e = y;
-        double* c = y + n;
-        for (int t = 0; t < nw; ++t)
-            for (int i = 0; i < n; ++i) {
-                w[t][i] = (s[i] > -f.radius && s[i] < f.radius) ? f.norm * (e[i] - f.tail) : 0.0;
-                e[i] *= c[i];
-                c[i] *= f.step;
-                s[i] += 1.0;
-            }
-    }
-
     void flush(Slot& s, const ImageView& img) {
         const int n = s.n, nw = 2 * b_ + 1, C = C_, x0 = s.px - b_, y0 = s.py - b_;
         s.n = 0;
@@ -205,9 +217,9 @@ class PixelTiles {
         const int r0 = std::max(0, img.row0 - y0), r1 = std::min(nw, img.row1 - y0);
         const int c0 = std::max(0, -x0), c1 = std::min(nw, img.width - x0);
         if (r0 >= r1 || c0 >= c1) return;
-        alignas(64) double wx[kWindow][kRun], wy[kWindow][kRun];
-        window_weights(x0, s.u, n, wx);
-        window_weights(y0, s.v, n, wy);
+        alignas(64) WindowTaps wx, wy;
+        window_taps(f_, x0, s.u, n, wx);
+        window_taps(f_, y0, s.v, n, wy);
         // P[i][j C + ch] = w_x,j(i) value_ch(i); the tile's row r is sum_i w_y,r(i) P[i]
         const int Q = (c1 - c0) * C;
         alignas(64) double P[kRun][kPStride];
@@ -229,7 +241,7 @@ class PixelTiles {
 
     // P[i][(j - c0) C + ch] = wx[j][i] value[i C + ch] (C fixed at compile time when kC > 0).
     template <int kC>
-    static void fill_products(int n, int c0, int c1, const double (*wx)[kRun], const double* value,
+    static void fill_products(int n, int c0, int c1, const WindowTaps& wx, const double* value,
                               double (*P)[kPStride], int C = kC) {
         if (kC > 0) C = kC;
         for (int i = 0; i < n; ++i) {
