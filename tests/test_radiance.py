@@ -135,3 +135,26 @@ def test_shadow_blocks_light():
     shadow_px = cam.project(np.array([[0.5, 0.0, 0.0]]))[0][0]
     col, row = int(shadow_px[0]), int(shadow_px[1])
     assert shadowed[row, col, 0] < 0.05 * without[row, col, 0]
+
+
+@pytest.mark.parametrize("kind", ["gaussian", "tent", "box"])
+@pytest.mark.parametrize("spp", [3, 16, 20])
+def test_image_is_the_filtered_sum_of_its_samples(kind, spp, sphere):
+    """Each pixel is sum_i W(centre - position_i) value_i / spp over the traced samples: the splat
+    (which sums a pixel's samples in a tile before adding them) against one written here with the
+    profiles above. spp 3 and 20 split pixels across packets; the sphere leaves the frame, so
+    windows are clipped at the image's borders."""
+    cam = torchigd.Camera.look_at(eye=(0, 0, 4), target=(0, 0, 0), fov=40, width=23, height=17)
+    t = np.array([1.1, 0.3, 0.0])
+    params = {"translation": torch.tensor(t)}
+    depth = torchigd.render(sphere, cam, params, spp=spp, filter=kind, outputs=("depth",))["depth"]
+    samples = torchigd.trace(sphere, cam, params, spp=spp, filter=kind, outputs=("depth",))
+    x = samples.hit_points + t  # no rotation: world = rest + translation
+    uv, front = cam.project(x)
+    assert front.all() and len(x) > 100 * spp
+    z = (x - cam.position) @ cam.rotation[:, 2]
+    wx = _profile(kind, np.arange(cam.width)[None] + 0.5 - uv[:, :1])
+    wy = _profile(kind, np.arange(cam.height)[None] + 0.5 - uv[:, 1:])
+    ref = np.einsum("n,nh,nw->hw", z, wy, wx) / spp
+    assert kind == "box" or (uv[:, 0] > cam.width).any()  # samples in the band right of the image
+    np.testing.assert_allclose(depth.numpy().reshape(ref.shape), ref, rtol=1e-9, atol=1e-12 * ref.max())
