@@ -221,18 +221,19 @@ class PixelTiles {
         window_taps(f_, x0, s.u, n, wx);
         window_taps(f_, y0, s.v, n, wy);
         // P[i][j C + ch] = w_x,j(i) value_ch(i); the tile's row r is sum_i w_y,r(i) P[i]
-        const int Q = (c1 - c0) * C;
+        const int Q = (c1 - c0) * C, Q4 = (Q + 3) / 4 * 4;  // columns, and rounded up to whole vectors
         alignas(64) double P[kRun][kPStride];
         if (C == 3) {
             fill_products<3>(n, c0, c1, wx, s.value, P);
-            for (int i = 0; i < n; ++i) P[i][15] = 0.0;  // add_row<16>'s padding
         } else {
             fill_products<0>(n, c0, c1, wx, s.value, P, C);
         }
+        for (int i = 0; i < n; ++i)
+            for (int q = Q; q < Q4; ++q) P[i][q] = 0.0;  // padding up to whole vectors
         for (int r = r0; r < r1; ++r) {
             double* dst = img.pixel(y0 + r, x0 + c0);
-            if (Q == 15) {  // rgb, the whole window: the row's 16 sums (one padding) in vector registers
-                add_row<16>(n, wy[r], P, 15, dst);
+            if (Q4 == 16) {  // rgb over the whole window: the row's 16 sums stay in vector registers
+                add_row<4>(n, wy[r], P, Q, dst);
             } else {
                 add_row<0>(n, wy[r], P, Q, dst);
             }
@@ -252,27 +253,21 @@ class PixelTiles {
         }
     }
 
-    // dst[q] += sum_i w[i] P[i][q], q < Q; kQ > 0: over kQ >= Q columns (a multiple of 4) in
-    // 4-wide vectors that stay in registers.
-    template <int kQ>
+    // dst[q] += sum_i w[i] P[i][q], q < Q, in 4-wide vectors over the padded columns: kV of them
+    // fixed at compile time (they stay in registers), or kV = 0: as many as Q needs.
+    template <int kV>
     static void add_row(int n, const double* w, const double (*P)[kPStride], int Q, double* dst) {
-        if (kQ == 0) {
-            double acc[kPStride] = {};
-            for (int i = 0; i < n; ++i)
-                for (int q = 0; q < Q; ++q) acc[q] += w[i] * P[i][q];
-            for (int q = 0; q < Q; ++q) dst[q] += acc[q];
-            return;
-        }
         typedef double v4d __attribute__((vector_size(32)));
-        constexpr int kV = kQ > 0 ? kQ / 4 : 1;
-        v4d acc[kV];
-        for (int k = 0; k < kV; ++k) acc[k] = v4d{0, 0, 0, 0};
+        constexpr int kMaxV = kPStride / 4;
+        const int nv = kV > 0 ? kV : (Q + 3) / 4;
+        v4d acc[kV > 0 ? kV : kMaxV];
+        for (int k = 0; k < nv; ++k) acc[k] = v4d{0, 0, 0, 0};
         for (int i = 0; i < n; ++i) {
             const v4d* row = reinterpret_cast<const v4d*>(P[i]);
-            for (int k = 0; k < kV; ++k) acc[k] += w[i] * row[k];
+            for (int k = 0; k < nv; ++k) acc[k] += w[i] * row[k];
         }
-        double out[4 * kV];
-        std::memcpy(out, acc, sizeof(out));
+        double out[4 * (kV > 0 ? kV : kMaxV)];
+        std::memcpy(out, acc, sizeof(double) * 4 * nv);
         for (int q = 0; q < Q; ++q) dst[q] += out[q];
     }
 
