@@ -73,12 +73,14 @@ def render_and_grad(pkg, mesh, cam, lights, terms, spp=16, dtype=torch.float32):
 
 
 def check_bits(pkgs):
+    # spp 8: packets of 16 pixels, one sample each; spp 16: a pixel's samples in one packet (the paths differ)
     for name in ("bunny", "spot"):
-        outs = [render_and_grad(p, *scene(p, name, 48), "auto", spp=8, dtype=torch.float64) for p in pkgs]
-        diffs = [float(np.abs(a - b).max()) for a, b in zip(*outs)]
-        same = all(np.array_equal(a, b) for a, b in zip(*outs))
-        print(f"{name}: image, translation and rotation gradients "
-              f"{'bit-identical' if same else 'differ by at most ' + ', '.join(f'{d:.3g}' for d in diffs)}")
+        for spp in (8, 16):
+            outs = [render_and_grad(p, *scene(p, name, 48), "auto", spp=spp, dtype=torch.float64) for p in pkgs]
+            diffs = [float(np.abs(a - b).max()) for a, b in zip(*outs)]
+            same = all(np.array_equal(a, b) for a, b in zip(*outs))
+            print(f"{name}, {spp} spp: image, translation and rotation gradients "
+                  f"{'bit-identical' if same else 'differ by at most ' + ', '.join(f'{d:.3g}' for d in diffs)}")
 
 
 def time_pair(pkgs, labels, name, size, reps):
