@@ -6,7 +6,8 @@ commit --base in a scratch worktree, loads it beside the current tree's build
 (pybind11 keeps their types apart: the base is compiled under another
 internals id, and its package is loaded as torchigd_base), and then
  1. checks that images and translation/rotation gradients agree bit for bit
-    (bunny and Spot, terms="auto"), and prints the largest difference if not;
+    (bunny and Spot, terms="auto", at 8 and 16 spp: the two packet layouts), and
+    prints the largest difference if not;
  2. alternates the base, the current build and the bare-Embree probe, and prints
     per mesh and size the minima as ratios to the probe and the median of the
     per-repetition ratio current/base with its quartiles (pairing the runs
