@@ -19,11 +19,13 @@ struct MeshLook {
     const float* face_color = nullptr;     // F*3: linear RGB
     const double* vertex_color = nullptr;  // V*3: linear RGB, by the mesh's own vertex ids
     const double* texture = nullptr;       // tex_h*tex_w*3 linear RGB, row 0 at the top of the image
+    const float* texture32 = nullptr;      // the same in float32 (a mesh's own texture: half the memory traffic)
     int tex_w = 0, tex_h = 0;
     bool nearest = false;                  // texel lookup: nearest instead of bilinear
     bool grad_texture = false, grad_vertex_color = false;  // gradients of those arrays are wanted
     bool smooth() const { return corner_normal != nullptr; }
-    bool textured() const { return texture != nullptr && corner_uv != nullptr; }
+    bool textured() const { return (texture != nullptr || texture32 != nullptr) && corner_uv != nullptr; }
+    double texel(size_t i) const { return texture ? texture[i] : static_cast<double>(texture32[i]); }
 };
 
 struct Appearance {
@@ -89,7 +91,10 @@ inline void prefetch_texels(const MeshLook& look, uint32_t f, float b1, float b2
     double uv[2];
     corner_lerp(look.corner_uv, 2, f, b1, b2, uv);
     const TexelTaps t = texel_taps(look, uv[0], uv[1]);
-    for (int k = 0; k < t.count; ++k) __builtin_prefetch(look.texture + 3 * static_cast<size_t>(t.index[k]));
+    for (int k = 0; k < t.count; ++k) {
+        const size_t i = 3 * static_cast<size_t>(t.index[k]);
+        __builtin_prefetch(look.texture ? static_cast<const void*>(look.texture + i) : look.texture32 + i);
+    }
 }
 
 // Hanika's shadow-terminator offset ("Hacking the shadow terminator", 2021):

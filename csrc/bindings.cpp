@@ -107,14 +107,16 @@ struct Look {
         l.corner_normal = f(corner_normal);
         l.face_color = f(face_color);
         l.vertex_color = d(vertex_color);
-        l.texture = d(texture);
+        const bool tex32 = !texture.is_none() && py::isinstance<FArray>(texture);
+        l.texture = tex32 ? nullptr : d(texture);
+        l.texture32 = tex32 ? f(texture) : nullptr;
         if (!texture.is_none()) {
-            const DArray t = texture.cast<DArray>();
+            const py::array t = texture.cast<py::array>();
             l.tex_h = static_cast<int>(t.shape(0));
             l.tex_w = static_cast<int>(t.shape(1));
         }
         l.nearest = nearest;
-        l.grad_texture = grad_texture && !texture.is_none();
+        l.grad_texture = grad_texture && l.texture != nullptr;  // gradients: of params' (float64) textures only
         l.grad_vertex_color = grad_vertex_color && !vertex_color.is_none();
         return l;
     }
@@ -137,7 +139,7 @@ Appearance appearance_of(const MeshList& meshes, const std::vector<Look>& looks)
         check(k.face_color, F * 3, "face_color", true);
         check(k.vertex_color, V * 3, "vertex_color", false);
         if (!k.texture.is_none()) {
-            const DArray t = k.texture.cast<DArray>();
+            const py::array t = k.texture.cast<py::array>();
             if (t.ndim() != 3 || t.shape(2) != 3 || t.shape(0) < 1 || t.shape(1) < 1)
                 throw std::invalid_argument("texture: (H, W, 3)");
         }
@@ -307,7 +309,10 @@ PYBIND11_MODULE(_tracer, m) {
                  l.corner_normal = f(corner_normal);
                  l.face_color = f(face_color);
                  l.vertex_color = d(vertex_color);
-                 l.texture = d(texture);
+                 // float32 stays float32 (a mesh's own texture); anything else becomes float64
+                 const bool tex32 = !texture.is_none() && py::isinstance<py::array>(texture) &&
+                                    texture.cast<py::array>().dtype().is(py::dtype::of<float>());
+                 l.texture = tex32 ? py::object(FArray(texture)) : d(texture);
                  l.nearest = nearest;
                  l.grad_texture = grad_texture;
                  l.grad_vertex_color = grad_vertex_color;

@@ -102,6 +102,23 @@ def test_textured_sphere_matches_an_independent_reference():
     assert err < 1.5 * noise + 2e-3
 
 
+@pytest.mark.parametrize("filter", ["bilinear", "nearest"])
+def test_a_meshs_own_texture_in_float32_shades_like_the_same_texture_in_float64(filter):
+    """The kernels read a mesh's own texture as float32 (half the memory traffic) and params' textures
+    as float64: the same texels give the same image up to float32 rounding of the texels."""
+    rng = np.random.default_rng(3)
+    mesh = textured_sphere(filter=filter)
+    mesh.texture = rng.uniform(0.05, 1.0, size=(13, 9, 3))  # not a checker: every texel and channel differs
+    cam = _cam(32)
+    lights = [torchigd.PointLight((1.0, 2.0, 3.0), 15.0)]
+    own = torchigd.render(mesh, cam, {"translation": torch.zeros(3, dtype=F64)}, lights=lights, spp=8)
+    given = torchigd.render(mesh, cam, {"translation": torch.zeros(3, dtype=F64),
+                                        "texture": torch.tensor(mesh.texture)}, lights=lights, spp=8)
+    assert own.dtype == given.dtype == F64 and own.max() > 0.1
+    np.testing.assert_allclose(own.numpy(), given.numpy(), rtol=1e-6, atol=1e-7 * float(own.max()))
+    assert not torch.equal(own, given)  # the float32 path was taken (a checker's texels would round exactly)
+
+
 def test_ambient_and_directional_lights_have_their_closed_forms():
     q = torchigd.Mesh([[-2, -2, 0], [2, -2, 0], [2, 2, 0], [-2, 2, 0]], [[0, 1, 2], [0, 2, 3]], albedo=(0.5, 0.4, 0.3))
     cam = torchigd.Camera.look_at((0, 0, 3), (0, 0, 0), fov=30, width=16, height=16)

@@ -229,7 +229,7 @@ class _Call:
         T = _tracer()
         out = []
         for m, mesh in enumerate(self.meshes):
-            tex = self.textures[m] if self.textures[m] is not None else mesh.texture
+            tex = self.textures[m] if self.textures[m] is not None else mesh._kernel_texture()
             vc = self.vcolors[m] if self.vcolors[m] is not None else mesh.vertex_colors
             if isinstance(tex, Tensor):
                 tex = tex.numpy()

@@ -222,6 +222,16 @@ class Mesh:
                                            np.float32)
         return self._corner_normals
 
+    def _kernel_texture(self):
+        """The texture as the kernels read a mesh's own: float32 (half the memory traffic of
+        float64 per texel lookup; 8-bit sources need far less precision), cached per array."""
+        if self.texture is None:
+            return None
+        if getattr(self, "_texture32_of", None) is not self.texture:
+            self._texture32 = np.ascontiguousarray(self.texture, dtype=np.float32)
+            self._texture32_of = self.texture
+        return self._texture32
+
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Rest-frame bounding box (min, max)."""
         return self._bounds
@@ -252,7 +262,7 @@ class Mesh:
 
     def __getstate__(self):
         state = dict(self.__dict__)
-        for k in ("_bvh", "_lock", "_uid"):
+        for k in ("_bvh", "_lock", "_uid", "_texture32", "_texture32_of"):  # the float32 copy is remade on use
             state.pop(k, None)
         state["_plane"] = False
         return state
