@@ -85,41 +85,51 @@ inline void splat_values(const Footprint& fp, const double* value, const ImageVi
 struct Gathered {
     double G[Channels::kMax] = {}, Gu[Channels::kMax] = {}, Gv[Channels::kMax] = {};
 };
-inline Gathered gather(const Footprint& fp, const double* grad_image, int width, int height, int C, bool slopes) {
+// gather() with C channels (fixed at compile time when kC > 0): per row the sums over
+// its taps (in registers), then the rows.
+template <int kC>
+inline Gathered gather_rows(const Footprint& fp, const double* grad_image, int width, int height, int C, bool slopes) {
+    if (kC > 0) C = kC;
+    constexpr int kN = kC > 0 ? kC : Channels::kMax;
     Gathered out;
     const int iy0 = std::max(0, -fp.y.first), iy1 = std::min(fp.y.count, height - fp.y.first);
     const int ix0 = std::max(0, -fp.x.first), ix1 = std::min(fp.x.count, width - fp.x.first);
-    if (C == 3) {  // rgb alone: the sums stay in registers
-        double g0 = 0, g1 = 0, g2 = 0, u0 = 0, u1 = 0, u2 = 0, v0 = 0, v1 = 0, v2 = 0;
-        for (int iy = iy0; iy < iy1; ++iy) {
-            const double* row = grad_image + 3 * (static_cast<size_t>(fp.y.first + iy) * width + fp.x.first);
-            const double wy = fp.y.w[iy], dwy = fp.y.dw[iy];
-            double r0 = 0, r1 = 0, r2 = 0, q0 = 0, q1 = 0, q2 = 0;  // sum_x g w_x, sum_x g dw_x
-            for (int ix = ix0; ix < ix1; ++ix) {
-                const double* g = row + 3 * ix;
-                const double wx = fp.x.w[ix], dwx = fp.x.dw[ix];
-                r0 += g[0] * wx; r1 += g[1] * wx; r2 += g[2] * wx;
-                q0 += g[0] * dwx; q1 += g[1] * dwx; q2 += g[2] * dwx;
+    double G[kN] = {}, Gu[kN] = {}, Gv[kN] = {};
+    for (int iy = iy0; iy < iy1; ++iy) {
+        const double* row = grad_image + static_cast<size_t>(C) * (static_cast<size_t>(fp.y.first + iy) * width + fp.x.first);
+        const double wy = fp.y.w[iy], dwy = fp.y.dw[iy];
+        double r[kN] = {}, q[kN] = {};  // sum_x g w_x, sum_x g dw_x
+        for (int ix = ix0; ix < ix1; ++ix) {
+            const double* g = row + C * ix;
+            const double wx = fp.x.w[ix], dwx = fp.x.dw[ix];
+            for (int c = 0; c < C; ++c) {
+                r[c] += g[c] * wx;
+                q[c] += g[c] * dwx;
             }
-            g0 += wy * r0; g1 += wy * r1; g2 += wy * r2;
-            u0 += wy * q0; u1 += wy * q1; u2 += wy * q2;
-            v0 += dwy * r0; v1 += dwy * r1; v2 += dwy * r2;
         }
-        out.G[0] = g0; out.G[1] = g1; out.G[2] = g2;
-        if (slopes) {
-            out.Gu[0] = u0; out.Gu[1] = u1; out.Gu[2] = u2;
-            out.Gv[0] = v0; out.Gv[1] = v1; out.Gv[2] = v2;
-        }
-        return out;
-    }
-    for_each_tap(fp, 0, height, width, [&](int row, int col, double w, double wu, double wv) {
-        const double* g = grad_image + static_cast<size_t>(C) * (static_cast<size_t>(row) * width + col);
         for (int c = 0; c < C; ++c) {
-            out.G[c] += g[c] * w;
-            if (slopes) { out.Gu[c] += g[c] * wu; out.Gv[c] += g[c] * wv; }
+            G[c] += wy * r[c];
+            Gu[c] += wy * q[c];
+            Gv[c] += dwy * r[c];
         }
-    });
+    }
+    for (int c = 0; c < C; ++c) {
+        out.G[c] = G[c];
+        if (slopes) {
+            out.Gu[c] = Gu[c];
+            out.Gv[c] = Gv[c];
+        }
+    }
     return out;
+}
+inline Gathered gather(const Footprint& fp, const double* grad_image, int width, int height, int C, bool slopes) {
+    switch (C) {  // the common channel sets at compile time: rgb, + mask or depth, + both, + normal
+        case 3: return gather_rows<3>(fp, grad_image, width, height, C, slopes);
+        case 4: return gather_rows<4>(fp, grad_image, width, height, C, slopes);
+        case 5: return gather_rows<5>(fp, grad_image, width, height, C, slopes);
+        case 6: return gather_rows<6>(fp, grad_image, width, height, C, slopes);
+        default: return gather_rows<0>(fp, grad_image, width, height, C, slopes);
+    }
 }
 
 // Filter weights of up to kWindowRun samples over one window of pixels, in
@@ -232,10 +242,12 @@ class PixelTiles {
             for (int q = Q; q < Q4; ++q) P[i][q] = 0.0;  // padding up to whole vectors
         for (int r = r0; r < r1; ++r) {
             double* dst = img.pixel(y0 + r, x0 + c0);
-            if (Q4 == 16) {  // rgb over the whole window: the row's 16 sums stay in vector registers
-                add_row<4>(n, wy[r], P, Q, dst);
-            } else {
-                add_row<0>(n, wy[r], P, Q, dst);
+            switch (Q4 / 4) {  // the row's sums in vector registers (the whole window: 3, 4, 5, 6 channels)
+                case 4: add_row<4>(n, wy[r], P, Q, dst); break;
+                case 5: add_row<5>(n, wy[r], P, Q, dst); break;
+                case 7: add_row<7>(n, wy[r], P, Q, dst); break;
+                case 8: add_row<8>(n, wy[r], P, Q, dst); break;
+                default: add_row<0>(n, wy[r], P, Q, dst);
             }
         }
     }

@@ -123,6 +123,23 @@ def test_gradcheck_of_each_output(output, key):
     assert gradcheck(f, (x0.clone().requires_grad_(True),), check_forward_ad=True)
 
 
+@pytest.mark.parametrize("outputs", [("rgb", "mask"), ("rgb", "mask", "depth"), ("rgb", "normal")])
+def test_gradcheck_of_rgb_with_other_outputs(outputs):
+    """4, 5 and 6 channels a pixel: the splat and the gather have code of their own for each."""
+    s = trimesh.creation.icosphere(subdivisions=2)
+    mesh = torchigd.Mesh(s.vertices * [1.0, 0.6, 0.4], s.faces, smooth=True)
+    cam = torchigd.Camera.look_at((0.3, 0.5, 3.5), (0, 0, 0), fov=45, width=10, height=10)
+    lights = [torchigd.PointLight((1.0, 2.0, 3.0), 10.0)]
+    x0 = torch.tensor([0.02, -0.03, 0.01], dtype=F64)
+    samples = torchigd.trace(mesh, cam, {"translation": x0}, lights=lights, spp=2, seed=3, outputs=outputs)
+
+    def f(x):
+        out = torchigd.shade(samples, {"translation": x}, outputs=outputs)
+        return torch.cat([out[o].reshape(-1) * (k + 1) for k, o in enumerate(outputs)])
+
+    assert gradcheck(f, (x0.clone().requires_grad_(True),), check_forward_ad=True)
+
+
 # ---- true derivatives ---------------------------------------------------------------------------------------
 
 def _convex():
