@@ -74,7 +74,8 @@ class Mesh:
         uv: (V, 2) per vertex or (F, 3, 2) per face corner, OpenGL/OBJ convention ((0, 0) is
             the bottom-left corner of the texture image).
         texture: (Ht, Wt, 3) linear float array or tensor, an 8-bit image (sRGB, decoded to
-            linear) or an image path; needs ``uv``. Wraps around (repeat).
+            linear) or an image path; needs ``uv``. Wraps around (repeat). Rendering reads it in float32
+            (pass it as ``params['texture']`` for float64 texels, and for their gradients).
         texture_filter: "bilinear" (default, as OpenGL's GL_LINEAR between texel centres) or "nearest".
         vertex_colors: (V, 3) linear RGB, interpolated across faces (8-bit values are sRGB-decoded).
         face_colors: (F, 3) linear RGB, one per face.
