@@ -26,6 +26,9 @@ struct MeshLook {
     bool smooth() const { return corner_normal != nullptr; }
     bool textured() const { return (texture != nullptr || texture32 != nullptr) && corner_uv != nullptr; }
     double texel(size_t i) const { return texture ? texture[i] : static_cast<double>(texture32[i]); }
+    const void* texel_address(size_t i) const {
+        return texture ? static_cast<const void*>(texture + i) : static_cast<const void*>(texture32 + i);
+    }
 };
 
 struct Appearance {
@@ -91,10 +94,7 @@ inline void prefetch_texels(const MeshLook& look, uint32_t f, float b1, float b2
     double uv[2];
     corner_lerp(look.corner_uv, 2, f, b1, b2, uv);
     const TexelTaps t = texel_taps(look, uv[0], uv[1]);
-    for (int k = 0; k < t.count; ++k) {
-        const size_t i = 3 * static_cast<size_t>(t.index[k]);
-        __builtin_prefetch(look.texture ? static_cast<const void*>(look.texture + i) : look.texture32 + i);
-    }
+    for (int k = 0; k < t.count; ++k) __builtin_prefetch(look.texel_address(3 * static_cast<size_t>(t.index[k])));
 }
 
 // Hanika's shadow-terminator offset ("Hacking the shadow terminator", 2021):

@@ -98,6 +98,7 @@ py::dict params_to_dict(const std::vector<ParamSet>& ps) {
 // One mesh's appearance arrays, kept alive (and typed) for the calls that use them.
 struct Look {
     py::object corner_uv, corner_normal, face_color, vertex_color, texture;  // None or arrays
+    bool texture32 = false;  // texture is float32 (a mesh's own), else float64
     bool nearest = false, grad_texture = false, grad_vertex_color = false;
     MeshLook view() const {
         MeshLook l;
@@ -107,9 +108,8 @@ struct Look {
         l.corner_normal = f(corner_normal);
         l.face_color = f(face_color);
         l.vertex_color = d(vertex_color);
-        const bool tex32 = !texture.is_none() && py::isinstance<FArray>(texture);
-        l.texture = tex32 ? nullptr : d(texture);
-        l.texture32 = tex32 ? f(texture) : nullptr;
+        l.texture = texture32 ? nullptr : d(texture);
+        l.texture32 = texture32 ? f(texture) : nullptr;
         if (!texture.is_none()) {
             const py::array t = texture.cast<py::array>();
             l.tex_h = static_cast<int>(t.shape(0));
@@ -310,9 +310,9 @@ PYBIND11_MODULE(_tracer, m) {
                  l.face_color = f(face_color);
                  l.vertex_color = d(vertex_color);
                  // float32 stays float32 (a mesh's own texture); anything else becomes float64
-                 const bool tex32 = !texture.is_none() && py::isinstance<py::array>(texture) &&
-                                    texture.cast<py::array>().dtype().is(py::dtype::of<float>());
-                 l.texture = tex32 ? py::object(FArray(texture)) : d(texture);
+                 l.texture32 = !texture.is_none() && py::isinstance<py::array>(texture) &&
+                               texture.cast<py::array>().dtype().is(py::dtype::of<float>());
+                 l.texture = l.texture32 ? py::object(FArray(texture)) : d(texture);
                  l.nearest = nearest;
                  l.grad_texture = grad_texture;
                  l.grad_vertex_color = grad_vertex_color;

@@ -57,6 +57,10 @@ inline double fast_exp(double x) {
     return y;
 }
 
+// Whether an image coordinate can reach any pixel: a point near the camera plane
+// projects arbitrarily far outside every image (and past int range).
+inline bool within_images(double u) { return std::fabs(u) < 1e9; }
+
 enum class FilterKind { Box = 0, Tent = 1, Gaussian = 2 };
 
 struct Filter {
@@ -67,6 +71,23 @@ struct Filter {
     double norm = 1.0;   // 1 / integral of the 1D profile
     double step = 0.0;   // gaussian: exp(-1 / sigma^2), the ratio of consecutive taps' ratios
     double a = 0.0;      // gaussian: 1 / (2 sigma^2), once (a division per tap is as slow as the tap)
+
+    // The Gaussian's taps by recurrence along pixels s, s + 1, ... (s = p + 0.5 - u):
+    // exp(-a (s+1)^2) = exp(-a s^2) exp(-a (2 s + 1)), the second factor itself
+    // shrinking by `step` a pixel; so two exp() per axis instead of one per tap.
+    // gaussian_exponents: the arguments of the two exp() at the first pixel;
+    // gaussian_weight, gaussian_slope: w and dw/du at s, given e = exp(-a s^2);
+    // gaussian_next: e and its factor c moved one pixel on.
+    void gaussian_exponents(double s, double& e_arg, double& c_arg) const {
+        e_arg = -a * s * s;
+        c_arg = -a * (2 * s + 1);
+    }
+    double gaussian_weight(double s, double e) const { return s > -radius && s < radius ? norm * (e - tail) : 0.0; }
+    double gaussian_slope(double s, double e) const { return s > -radius && s < radius ? norm * e * s * (2 * a) : 0.0; }
+    void gaussian_next(double& e, double& c) const {
+        e *= c;
+        c *= step;
+    }
 
     static Filter make(int kind_id) {
         Filter f;
@@ -123,33 +144,28 @@ struct FilterTaps {
     bool begin(const Filter& f, double u) {
         count = 0;
         first = 0;
-        if (!(std::fabs(u) < 1e9)) return false;
+        if (!within_images(u)) return false;
         first = floor_int(u - 0.5 - f.radius) + 1;
         return true;
     }
 
-    // The Gaussian's taps in two steps, so that a footprint's two axes share one
-    // 4-wide exp: consecutive taps differ by 1 px, exp(-a (s+1)^2) = exp(-a s^2) exp(-a (2 s + 1)),
-    // so two exp() per axis instead of one per tap (this is the hot path of splatting).
-    // Pixel p has centre p + 0.5 and is reached when |p + 0.5 - u| < radius.
+    // The Gaussian's taps (Filter::gaussian_*) in two steps, so that a footprint's two
+    // axes share one 4-wide exp (this is the hot path of splatting). Pixel p has
+    // centre p + 0.5 and is reached when |p + 0.5 - u| < radius.
     // gaussian_start: `first` and the two exponents (false: no taps);
     // gaussian_finish: the taps from the two exponentials.
     bool gaussian_start(const Filter& f, double u, double* exponents) {
         exponents[0] = exponents[1] = 0;
         if (!begin(f, u)) return false;
-        const double a = f.a, s = first + 0.5 - u;
-        exponents[0] = -a * s * s;
-        exponents[1] = -a * (2 * s + 1);
+        f.gaussian_exponents(first + 0.5 - u, exponents[0], exponents[1]);
         return true;
     }
     void gaussian_finish(const Filter& f, double u, const double* e_c) {
-        const double a = f.a, step = f.step;
         double s = first + 0.5 - u, e = e_c[0], c = e_c[1];
         for (; s < f.radius && count < kMax; s += 1.0, ++count) {
-            w[count] = s > -f.radius ? f.norm * (e - f.tail) : 0.0;
-            dw[count] = s > -f.radius ? f.norm * e * s * (2 * a) : 0.0;  // d/du of w(s), s = p + 0.5 - u
-            e *= c;
-            c *= step;
+            w[count] = f.gaussian_weight(s, e);
+            dw[count] = f.gaussian_slope(s, e);  // d/du of w(s), s = p + 0.5 - u
+            f.gaussian_next(e, c);
         }
     }
 

@@ -610,7 +610,7 @@ std::vector<double> shade_splat(const MeshList& meshes, const std::vector<std::v
             double vmin = INFINITY, vmax = -INFINITY;
             for (size_t i = chunks[k].lo; i < chunks[k].hi; ++i) {
                 const SampleEval e = evaluate_sample(recs[chunks[k].view][i], c, false);
-                if (!e.valid || !(std::fabs(e.proj.v) < 1e9)) continue;
+                if (!e.valid || !within_images(e.proj.v)) continue;
                 vmin = std::min(vmin, e.proj.v);
                 vmax = std::max(vmax, e.proj.v);
             }

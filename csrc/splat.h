@@ -154,13 +154,13 @@ inline void window_taps(const Filter& f, int x0, const double* u_in, int n, Wind
             }
         return;
     }
-    // FilterTaps::gaussian_finish's recurrence, from the window's first pixel, all samples at once
-    const double a = f.a, R = f.radius, norm = f.norm, tail = f.tail, step = f.step;
+    // the Gaussian's recurrence (Filter::gaussian_*) from the window's first pixel, all samples at
+    // once; on a local copy of the filter, which the stores to w cannot alias (so the loops vectorise)
+    const Filter g = f;
     alignas(64) double s[kWindowRun], x[2 * kWindowRun], y[2 * kWindowRun];
     for (int i = 0; i < kWindowRun; ++i) {
         s[i] = x0 + 0.5 - u[i];
-        x[i] = -a * s[i] * s[i];
-        x[kWindowRun + i] = -a * (2 * s[i] + 1);
+        g.gaussian_exponents(s[i], x[i], x[kWindowRun + i]);
     }
     fast_exp_n<2 * kWindowRun>(x, y);
     double* e = y;
@@ -168,9 +168,8 @@ inline void window_taps(const Filter& f, int x0, const double* u_in, int n, Wind
     for (int t = 0; t < nw; ++t) {
         double* wt = w[t];
         for (int i = 0; i < kWindowRun; ++i) {
-            wt[i] = (s[i] > -R && s[i] < R) ? norm * (e[i] - tail) : 0.0;
-            e[i] *= c[i];
-            c[i] *= step;
+            wt[i] = g.gaussian_weight(s[i], e[i]);
+            g.gaussian_next(e[i], c[i]);
             s[i] += 1.0;
         }
     }
@@ -196,7 +195,7 @@ class PixelTiles {
     }
     // value: the sample's C values (already weighted), splatted at (u, v).
     void add(double u, double v, const double* value, const ImageView& img) {
-        if (!(std::fabs(u) < 1e9) || !(std::fabs(v) < 1e9)) return;  // reaches no pixel (as FilterTaps::begin)
+        if (!within_images(u) || !within_images(v)) return;  // reaches no pixel
         const int px = floor_int(u), py = floor_int(v);
         Slot& s = slot_[(px & 3) | (py & 3) << 2];
         if (s.n && (s.px != px || s.py != py || s.n == kRun)) flush(s, img);
