@@ -16,6 +16,7 @@
 #include "embree_scene.h"
 #include "integrator.h"
 #include "ray_query.h"
+#include "rotation.h"
 
 namespace py = pybind11;
 using namespace tigd;
@@ -535,6 +536,13 @@ PYBIND11_MODULE(_tracer, m) {
         for (py::ssize_t i = 0; i < s.size(); ++i) f.eval(s.data()[i], w.mutable_data()[i], dw.mutable_data()[i]);
         return py::make_tuple(w, dw, f.radius);
     });
+    m.def("rodrigues", [](DArray w) {
+        if (w.ndim() < 1 || w.shape(w.ndim() - 1) != 3) throw std::invalid_argument("w: expected shape (..., 3)");
+        const py::ssize_t n = w.size() / 3;
+        py::array_t<double> R({n, py::ssize_t{3}, py::ssize_t{3}}), J({n, py::ssize_t{3}, py::ssize_t{3}, py::ssize_t{3}});
+        for (py::ssize_t i = 0; i < n; ++i) rodrigues(w.data() + 3 * i, R.mutable_data() + 9 * i, J.mutable_data() + 27 * i);
+        return py::make_tuple(R, J);
+    }, "rotation matrices (n, 3, 3) of axis-angle vectors (..., 3), and their Jacobians dR_ij/dw_k (n, 3, 3, 3)");
     m.def("fast_exp", [](DArray x) {
         py::array_t<double> out(x.size());
         for (py::ssize_t i = 0; i < x.size(); ++i) out.mutable_data()[i] = fast_exp(x.data()[i]);

@@ -188,3 +188,27 @@ def test_axis_angle_matrix():
     R0 = torchigd.axis_angle_to_matrix(z)
     R0[0, 1].backward()
     assert torch.isfinite(z.grad).all() and z.grad[2] == pytest.approx(-1.0)
+
+
+@pytest.mark.parametrize("scale", [0.0, 1e-6, 1e-3, 0.5, 3.0, math.pi - 1e-6])
+def test_render_rotations_are_the_torch_formula_in_one_node(scale):
+    """params' rotations go through one fused node (the C++ Rodrigues and its Jacobian): the same
+    matrices, gradients and tangents as axis_angle_to_matrix, at zero, in its Taylor range and near pi."""
+    from torchigd.rotations import _Rodrigues, rotation_matrices
+
+    gen = torch.Generator().manual_seed(3)
+    w = torch.randn(4, 2, 3, dtype=F64, generator=gen)
+    w = (scale * w / w.norm(dim=-1, keepdim=True)).requires_grad_()
+    R0, R1 = torchigd.axis_angle_to_matrix(w), rotation_matrices(w)
+    assert R1.grad_fn is not None and R1.grad_fn.name() == "_RodriguesBackward"
+    torch.testing.assert_close(R1, R0, rtol=0, atol=2e-15)
+    g = torch.randn(R0.shape, dtype=F64, generator=gen)
+    (g0,) = torch.autograd.grad(R0, w, g)
+    (g1,) = torch.autograd.grad(R1, w, g)
+    torch.testing.assert_close(g1, g0, rtol=1e-12, atol=1e-15)
+    x = w.detach()[:1].requires_grad_()
+    assert gradcheck(_Rodrigues.apply, (x,), check_forward_ad=True)
+    assert torch.autograd.gradgradcheck(_Rodrigues.apply, (x,))  # create_graph differentiates the torch formula
+    # torch.func sees the torch formula; a tensor without grad skips autograd altogether
+    torch.testing.assert_close(torch.func.vmap(rotation_matrices)(w.detach()), R0.detach(), rtol=0, atol=2e-15)
+    assert rotation_matrices(w.detach()).grad_fn is None

@@ -16,6 +16,7 @@ the backward frees it, and all kept hits together never exceed
 """
 from __future__ import annotations
 
+import inspect
 import itertools
 import threading
 import weakref
@@ -632,6 +633,12 @@ class EstimatorJvp(Estimator):
             img = _jvp_op(token, tensors[:n], tensors[n:n + M], tensors[n + M:], ts, ctx.seed, *_encode(config),
                           moving)
         return _guard([img], tensors)[0], None, None
+
+
+# torch.autograd.Function.apply binds the arguments of a setup_context-style Function with
+# inspect.signature on every call; a signature computed once spares it the parsing (~10 us a call).
+for _fn in (Estimator.forward, _NoSecondOrder.forward):
+    _fn.__signature__ = inspect.signature(_fn)
 
 
 def apply(config: Config, seed: int, keep: bool, inputs):

@@ -48,7 +48,7 @@ import numpy as np
 import torch
 
 from . import _checks
-from .rotations import axis_angle_to_matrix
+from .rotations import rotation_matrices
 
 MESH_KEYS = ("translation", "rotation", "albedo")
 CAMERA_KEYS = ("camera_translation", "camera_rotation", "camera_focal", "camera_principal")
@@ -329,7 +329,7 @@ def resolve(params, meshes, lights, cameras, background=0.0) -> Resolved:
         return x if x.dim() == len(tail) + 1 else x.unsqueeze(0).expand((B,) + tuple(tail))
 
     t = batched(items["translation"], (M, 3)) if "translation" in items else torch.zeros(B, M, 3, dtype=F64)
-    R = axis_angle_to_matrix(batched(items["rotation"], (M, 3))) if "rotation" in items else \
+    R = rotation_matrices(batched(items["rotation"], (M, 3))) if "rotation" in items else \
         torch.eye(3, dtype=F64).expand(B, M, 3, 3)
     albedo = batched(items["albedo"], (M, 3)) if "albedo" in items else \
         torch.stack([m._albedo_t for m in meshes]).expand(B, M, 3)
@@ -344,7 +344,7 @@ def resolve(params, meshes, lights, cameras, background=0.0) -> Resolved:
     cam_R = torch.stack([c._t[0] for c in cameras]).expand(B, V, 3, 3)
     cam_t = torch.stack([c._t[1] for c in cameras]).expand(B, V, 3)
     if "camera_rotation" in items:
-        cam_R = axis_angle_to_matrix(batched(items["camera_rotation"], (V, 3))) @ cam_R
+        cam_R = rotation_matrices(batched(items["camera_rotation"], (V, 3))) @ cam_R
     if "camera_translation" in items:
         cam_t = cam_t + batched(items["camera_translation"], (V, 3))
     intr0 = torch.stack([c._t[2] for c in cameras])

@@ -63,3 +63,60 @@ def matrix_to_axis_angle(R: torch.Tensor) -> torch.Tensor:
     w_pi = (sign * angle)[..., None] * axis
     near_pi = cos < -0.99
     return torch.where(near_pi[..., None], w_pi, w_regular)
+
+
+# ---- the render's own rotations: one autograd node instead of some thirty -----------------------------
+
+def _rodrigues_kernel(w):
+    """R (..., 3, 3) and dR/dw (..., 3, 3, 3) of a CPU float64 tensor w (..., 3), by the C++
+    kernel (csrc/rotation.h: the coefficients and series of axis_angle_to_matrix)."""
+    from . import _tracer
+
+    R, J = _tracer.rodrigues(w.detach().numpy())
+    shape = w.shape[:-1]
+    return torch.from_numpy(R).reshape(shape + (3, 3)), torch.from_numpy(J).reshape(shape + (3, 3, 3))
+
+
+class _Rodrigues(torch.autograd.Function):
+    """axis_angle_to_matrix on a CPU float64 tensor as one autograd node: the Jacobian comes
+    with R, and the backward is one contraction (create_graph differentiates the torch
+    formula instead, so that second derivatives stay exact)."""
+
+    @staticmethod
+    def forward(ctx, w):
+        R, J = _rodrigues_kernel(w)
+        ctx.save_for_backward(w, J)
+        ctx.save_for_forward(J)
+        return R
+
+    @staticmethod
+    def backward(ctx, grad_R):
+        w, J = ctx.saved_tensors
+        if torch.is_grad_enabled():
+            with torch.enable_grad():
+                (g,) = torch.autograd.grad(axis_angle_to_matrix(w), w, grad_R, create_graph=True)
+            return g
+        return (J * grad_R[..., None]).sum((-3, -2))
+
+    @staticmethod
+    def jvp(ctx, dw):
+        J = ctx.saved_tensors[-1]  # what save_for_forward kept
+        return (J * dw[..., None, None, :]).sum(-1)
+
+
+def rotation_matrices(w: torch.Tensor) -> torch.Tensor:
+    """axis_angle_to_matrix for the render's params: the same values, in one autograd node when w
+    is a plain CPU float64 tensor in eager mode (the torch formula under torch.compile and torch.func)."""
+    from .params import _is_transformed
+
+    if torch.compiler.is_compiling() or _is_transformed(w) or w.device.type != "cpu" or w.dtype != torch.float64:
+        return axis_angle_to_matrix(w)
+    if not w.requires_grad and not _forward_ad_active():
+        return _rodrigues_kernel(w)[0]
+    return _Rodrigues.apply(w)
+
+
+def _forward_ad_active() -> bool:
+    import torch.autograd.forward_ad as fwAD
+
+    return getattr(fwAD, "_current_level", -1) >= 0
