@@ -156,3 +156,38 @@ def test_output_dtype_and_device(tri, cam):
     img = torchigd.render(tri, cam, {}, spp=1)
     assert img.dtype == torch.get_default_dtype()
     assert cam.width == 8 and cam.height == 8
+
+
+INF = float("inf")
+
+
+@pytest.mark.parametrize(
+    "params, match",
+    [
+        ({"translation": torch.tensor([0.0, 0.0, -INF])}, r"translation.*NaN or Inf"),
+        ({"translation": torch.tensor([2e15, 0.0, 0.0])}, r"translation.*exceeds"),
+        ({"rotation": torch.tensor([INF, 0.0, 0.0])}, r"rotation.*NaN or Inf"),
+        ({"albedo": torch.tensor([0.5, -0.1, 0.5])}, r"albedo.*non-negative"),
+        ({"albedo": torch.tensor([0.5, 1e31, 0.5])}, r"albedo.*exceeds"),
+        ({"light_intensity": torch.tensor([-1.0, 1.0, 1.0])}, r"light_intensity.*non-negative"),
+        ({"light_position": torch.tensor([0.0, float("nan"), 5.0])}, r"light_position.*NaN or Inf"),
+        ({"camera_translation": torch.tensor([0.0, -3e15, 0.0])}, r"camera_translation.*exceeds"),
+        ({"camera_rotation": torch.tensor([0.0, 0.0, -INF])}, r"camera_rotation.*NaN or Inf"),
+        ({"camera_focal": torch.tensor([0.0, 10.0])}, r"camera_focal.*positive"),
+        ({"camera_focal": torch.tensor([10.0, -1.0])}, r"camera_focal.*positive"),
+        ({"camera_principal": torch.tensor([2e12, 4.0])}, r"camera_focal.*principal.*exceeds"),
+    ],
+)
+def test_every_resolved_value_is_checked(tri, cam, params, match):
+    """The one-pass bounds check of the kernels' inputs catches each kind of bad value in each
+    input, and the message names it; values at the limits pass."""
+    with pytest.raises(ValueError, match=match):
+        torchigd.render(tri, cam, params, lights=[torchigd.PointLight((0, 0, 5), 1.0)], spp=1)
+
+
+def test_values_at_the_limits_pass(tri, cam):
+    f64 = torch.float64
+    img = torchigd.render(tri, cam, {"albedo": torch.zeros(3, dtype=f64), "translation": torch.tensor([0.0, 0.0, -1e14], dtype=f64),
+                                     "light_intensity": torch.tensor([0.0, 1e30, 0.0], dtype=f64)},
+                          lights=[torchigd.PointLight((0, 0, 5), 1.0)], spp=1, background=1e30)
+    assert torch.isfinite(img).all()

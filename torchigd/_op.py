@@ -113,6 +113,9 @@ _caches: "OrderedDict[int, tuple]" = OrderedDict()  # token -> (SampleCache, its
 _cached = [0]  # their bytes, all together
 _records: "weakref.WeakValueDictionary[int, object]" = weakref.WeakValueDictionary()
 _record_ids = itertools.count(1)
+# Settings without a boundary choice, by (config, seed, scene_grad): a render loop makes the same ones
+_settings_made: "OrderedDict[tuple, object]" = OrderedDict()
+_SETTINGS_KEPT = 32
 
 
 def register_records(samples) -> int:
@@ -168,6 +171,30 @@ def _tracer():
 
 # ---- the kernels' work, on concrete tensors ---------------------------------------------------------
 
+_bounds_made: dict = {}
+
+
+def _check_bounds(shapes: tuple):
+    """Per value of the TENSORS arrays (of these shapes) laid end to end, the lowest and highest
+    it may be (_BOUNDS, _NON_NEGATIVE, focal lengths > 0; finite elsewhere): _Call._check in one pass."""
+    made = _bounds_made.get(shapes)
+    if made is None:
+        lo, hi = [], []
+        for k, shape in zip(TENSORS, shapes):
+            n = int(np.prod(shape))
+            limit = _BOUNDS.get(k, np.finfo(np.float64).max)  # the largest finite value: inf fails
+            low = np.full(shape, 0.0 if k in _NON_NEGATIVE else -limit)
+            if k == "intr":
+                low[..., :2] = np.nextafter(0.0, 1.0)  # focal lengths: positive
+            lo.append(low.reshape(n))
+            hi.append(np.full(n, limit))
+        made = (np.concatenate(lo), np.concatenate(hi))
+        if len(_bounds_made) > 64:
+            _bounds_made.clear()
+        _bounds_made[shapes] = made
+    return made
+
+
 class _Call:
     """One kernel call: the meshes, settings and arrays the C++ code takes."""
 
@@ -194,7 +221,21 @@ class _Call:
             self._check()
 
     def _check(self):
-        """Values are checked here, once, where they are concrete (also under torch.compile and vmap)."""
+        """Values are checked here, once, where they are concrete (also under torch.compile and vmap):
+        all arrays in one pass, and one by one (for the message) only when something is wrong."""
+        arrays = [self._arrays[k] for k in TENSORS]
+        lo, hi = _check_bounds(tuple(a.shape for a in arrays))
+        flat = np.concatenate([a.reshape(-1) for a in arrays])
+        if not ((flat >= lo).all() and (flat <= hi).all()):  # NaN fails both
+            self._check_each()
+        for name, arrays in (("params['texture']", self.textures), ("params['vertex_colors']", self.vcolors)):
+            for m, a in enumerate(arrays):
+                if a is not None and not bool(torch.isfinite(a).all()):
+                    raise ValueError(f"{name}: mesh {m}'s contains NaN or Inf")
+                if a is not None and bool((a < 0).any()):
+                    raise ValueError(f"{name}: mesh {m}'s colours must be non-negative")
+
+    def _check_each(self):
         for k, v in self._arrays.items():
             if not np.isfinite(v).all():
                 raise ValueError(f"{SOURCE[k]}: contains NaN or Inf")
@@ -204,12 +245,7 @@ class _Call:
                 raise ValueError(f"{SOURCE[k]}: must be non-negative")
         if (self._arrays["intr"][..., :2] <= 0).any():
             raise ValueError("params['camera_focal']: focal lengths must be positive")
-        for name, arrays in (("params['texture']", self.textures), ("params['vertex_colors']", self.vcolors)):
-            for m, a in enumerate(arrays):
-                if a is not None and not bool(torch.isfinite(a).all()):
-                    raise ValueError(f"{name}: mesh {m}'s contains NaN or Inf")
-                if a is not None and bool((a < 0).any()):
-                    raise ValueError(f"{name}: mesh {m}'s colours must be non-negative")
+        raise AssertionError("_check: the one-pass bounds and the checks one by one disagree")  # pragma: no cover
 
     @property
     def batch(self) -> int:
@@ -246,12 +282,30 @@ class _Call:
         return out
 
     def settings(self, boundary: bool):
-        from .terms import choose_for_call
-
+        """The C++ Settings of this call; `boundary`: with the boundary terms' choice (the backward's).
+        Those without a choice depend only on the config, seed and scene_grad: made once and kept."""
         c = self.config
-        choice = choose_for_call(self) if boundary else None
         scene_grad = self.needs is None or any(self.needs[i] for i, k in enumerate(TENSORS)
                                                if k in ("light_vec", "light_I", "cam_R", "cam_t", "intr", "background"))
+        if boundary and c.terms != "interior":  # terms="interior" chooses no boundary term: the same Settings
+            from .terms import choose_for_call
+
+            return self._make_settings(choose_for_call(self), scene_grad)
+        key = (c, self.seed, scene_grad)
+        with _lock:
+            made = _settings_made.get(key)
+            if made is not None:
+                _settings_made.move_to_end(key)
+                return made
+        made = self._make_settings(None, scene_grad)
+        with _lock:
+            _settings_made[key] = made
+            while len(_settings_made) > _SETTINGS_KEPT:
+                _settings_made.popitem(last=False)
+        return made
+
+    def _make_settings(self, choice, scene_grad: bool):
+        c = self.config
         return _tracer().Settings(
             width=c.width, height=c.height, filter=c.filter, spp=c.spp, seed=self.seed & (2**64 - 1),
             channels=c.flags(), light_kinds=list(c.light_kinds), pivots=np.stack([m.pivot for m in self.meshes]),
@@ -315,7 +369,7 @@ def _forward_impl(call: _Call, keep: bool):
                          "params or dimmer lights")
     token = _keep(cache) if cache is not None else 0
     ids = torch.from_numpy(ids) if ids is not None else torch.empty(0, dtype=torch.int32)
-    return out, ids, torch.tensor(token, dtype=torch.int64)
+    return out, ids, torch.scalar_tensor(token, dtype=torch.int64)
 
 
 def _eager_forward(config: Config, seed: int, keep: bool, inputs):

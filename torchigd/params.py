@@ -242,7 +242,18 @@ def _constant_rgb(value) -> torch.Tensor:
         raise ValueError("background: contains NaN or Inf")
     if any(x < 0 for x in values):
         raise ValueError(f"background: must be non-negative, got {values}")
-    return torch.tensor(values, dtype=F64)
+    if torch.compiler.is_compiling():
+        return torch.tensor(values, dtype=F64)
+    key = tuple(values)
+    kept = _rgb_kept.get(key)
+    if kept is None:
+        if len(_rgb_kept) >= 64:
+            _rgb_kept.clear()
+        kept = _rgb_kept[key] = torch.tensor(values, dtype=F64)
+    return kept
+
+
+_rgb_kept: dict = {}  # constant backgrounds as tensors, by value (read only, like _SceneConstants)
 
 
 def result_dtype(values) -> torch.dtype:
@@ -253,6 +264,58 @@ def result_dtype(values) -> torch.dtype:
             d = v.dtype if v.is_floating_point() else torch.get_default_dtype()
             dtype = d if dtype is None else torch.promote_types(dtype, d)
     return torch.get_default_dtype() if dtype is None else dtype
+
+
+@dataclass
+class _SceneConstants:
+    """What the kernels read of the scene's own objects when params leave it alone: the rest
+    poses, albedos, lights and cameras, stacked (1, M, ...), (1, L, ...) and (1, V, ...)."""
+
+    t: torch.Tensor
+    R: torch.Tensor
+    albedo: torch.Tensor
+    light_vec: torch.Tensor
+    light_I: torch.Tensor
+    cam_R: torch.Tensor
+    cam_t: torch.Tensor
+    intr: torch.Tensor
+
+
+def _stack_constants(meshes, lights, cameras) -> _SceneConstants:
+    M = len(meshes)
+
+    def none():  # no lights: an empty tensor each (autograd.Function inputs must be distinct)
+        return torch.zeros(1, 0, 3, dtype=F64)
+
+    return _SceneConstants(
+        torch.zeros(1, M, 3, dtype=F64), torch.eye(3, dtype=F64).expand(1, M, 3, 3),
+        torch.stack([m._albedo_t for m in meshes])[None],
+        torch.stack([l._t[0] for l in lights])[None] if lights else none(),
+        torch.stack([l._t[1] for l in lights])[None] if lights else none(),
+        torch.stack([c._t[0] for c in cameras])[None], torch.stack([c._t[1] for c in cameras])[None],
+        torch.stack([c._t[2] for c in cameras])[None])
+
+
+# The same scene in a render loop stacks the same constants: they are kept per scene (its objects
+# are immutable; weak references make sure a key's objects are still the ones it was made of).
+_constants_kept: dict = {}
+
+
+def _scene_constants(meshes, lights, cameras) -> _SceneConstants:
+    if torch.compiler.is_compiling():
+        return _stack_constants(meshes, lights, cameras)
+    objects = (*meshes, *lights, *cameras)
+    key = (len(meshes), len(lights), tuple(id(o) for o in objects))
+    kept = _constants_kept.get(key)
+    if kept is not None and all(r() is o for r, o in zip(kept[0], objects)):
+        return kept[1]
+    import weakref
+
+    made = _stack_constants(meshes, lights, cameras)
+    if len(_constants_kept) >= 16:
+        _constants_kept.clear()
+    _constants_kept[key] = (tuple(weakref.ref(o) for o in objects), made)
+    return made
 
 
 def resolve(params, meshes, lights, cameras, background=0.0) -> Resolved:
@@ -328,32 +391,32 @@ def resolve(params, meshes, lights, cameras, background=0.0) -> Resolved:
     def batched(x, tail):  # (B, *tail) from (*tail) or (B, *tail)
         return x if x.dim() == len(tail) + 1 else x.unsqueeze(0).expand((B,) + tuple(tail))
 
-    t = batched(items["translation"], (M, 3)) if "translation" in items else torch.zeros(B, M, 3, dtype=F64)
-    R = rotation_matrices(batched(items["rotation"], (M, 3))) if "rotation" in items else \
-        torch.eye(3, dtype=F64).expand(B, M, 3, 3)
-    albedo = batched(items["albedo"], (M, 3)) if "albedo" in items else \
-        torch.stack([m._albedo_t for m in meshes]).expand(B, M, 3)
-    vec = (torch.stack([l._t[0] for l in lights]) if L else torch.zeros(0, 3, dtype=F64)).expand(B, L, 3)
+    k = _scene_constants(meshes, lights, cameras)
+
+    def lead(x):  # a constant with its leading axis of 1, for B poses
+        return x if B == 1 else x.expand((B,) + tuple(x.shape[1:]))
+
+    t = batched(items["translation"], (M, 3)) if "translation" in items else lead(k.t)
+    R = rotation_matrices(batched(items["rotation"], (M, 3))) if "rotation" in items else lead(k.R)
+    albedo = batched(items["albedo"], (M, 3)) if "albedo" in items else lead(k.albedo)
+    vec = lead(k.light_vec)
     for key, idx in (("light_position", point), ("light_direction", directional)):
         if key in items:
             rows = batched(items[key], (len(idx), 3))
             cols = [rows[:, idx.index(i)] if i in idx else vec[:, i] for i in range(L)]
             vec = torch.stack(cols, 1)
-    light_I = batched(items["light_intensity"], (L, 3)) if "light_intensity" in items else \
-        (torch.stack([l._t[1] for l in lights]) if L else torch.zeros(0, 3, dtype=F64)).expand(B, L, 3)
-    cam_R = torch.stack([c._t[0] for c in cameras]).expand(B, V, 3, 3)
-    cam_t = torch.stack([c._t[1] for c in cameras]).expand(B, V, 3)
+    light_I = batched(items["light_intensity"], (L, 3)) if "light_intensity" in items else lead(k.light_I)
+    cam_R, cam_t = lead(k.cam_R), lead(k.cam_t)
     if "camera_rotation" in items:
         cam_R = rotation_matrices(batched(items["camera_rotation"], (V, 3))) @ cam_R
     if "camera_translation" in items:
         cam_t = cam_t + batched(items["camera_translation"], (V, 3))
-    intr0 = torch.stack([c._t[2] for c in cameras])
-    focal, principal = intr0[:, :2].expand(B, V, 2), intr0[:, 2:].expand(B, V, 2)
-    if "camera_focal" in items:
-        focal = batched(items["camera_focal"], (V, 2))
-    if "camera_principal" in items:
-        principal = batched(items["camera_principal"], (V, 2))
-    intr = torch.cat([focal, principal], -1)
+    intr = lead(k.intr)
+    if "camera_focal" in items or "camera_principal" in items:
+        focal = batched(items["camera_focal"], (V, 2)) if "camera_focal" in items else intr[..., :2].expand(B, V, 2)
+        principal = batched(items["camera_principal"], (V, 2)) if "camera_principal" in items else \
+            intr[..., 2:].expand(B, V, 2)
+        intr = torch.cat([focal, principal], -1)
     background = to64(bg).reshape(-1).expand(3).expand(B, 3)
     mesh_grad = tuple(any(rows[m] for rows in mesh_rows) for m in range(M))
     tensors = [R, t, albedo, vec, light_I, cam_R, cam_t, intr, background]
