@@ -87,6 +87,29 @@ def test_cameras_and_meshes_are_immutable_copies():
     assert "forward=" in repr(c) and "down=" in repr(c)
 
 
+
+def test_kept_scene_constants_follow_the_objects_not_their_addresses():
+    """The scene's stacked constants are kept per scene: cameras and lights made and dropped in a
+    loop (their addresses reused) each render as themselves, as with nothing kept."""
+    from torchigd import params
+
+    mesh = _scene(8)[0]
+
+    def scene(i):
+        return (torchigd.Camera.look_at((0.3 * i, 0.2, 4), (0, 0, 0), fov=40, width=8, height=8),
+                torchigd.PointLight((2, 3 - i, 4), 10.0 + 5 * i))
+    expected = []
+    for i in range(4):
+        params._constants_kept.clear()
+        cam, light = scene(i)
+        expected.append(torchigd.render(mesh, cam, {}, lights=light, spp=1))
+    for i in range(4):
+        cam, light = scene(i)
+        assert torch.equal(torchigd.render(mesh, cam, {}, lights=light, spp=1), expected[i]), i
+        del cam, light
+    assert not torch.equal(expected[0], expected[1])
+
+
 def test_moving_a_camera_between_forward_and_backward_is_impossible():
     mesh, cam, lights = _scene(16)
     t = torch.zeros(3, requires_grad=True)
