@@ -411,7 +411,9 @@ void BoundaryTerms::plan_primary() {
         if (!Settings::selected(s_.primary_meshes, m)) continue;
         const MeshEdges& E = top_.mesh(m).edges();
         const Vec3 eye_c = to_rest(s_, p_, m, c_.tc) - E.centre;
-        for (int64_t e = 0; e < E.size_edges(); ++e) {
+        std::vector<int64_t> maybe;
+        contour_candidates(E, eye_c, true, maybe);
+        for (int64_t e : maybe) {
             int inside;
             if (!is_contour_from_point(E, e, eye_c, inside)) continue;
             Candidate c;
@@ -566,7 +568,9 @@ void BoundaryTerms::plan_shadows() {
             const Mat3 R = p_.mesh_R(m);
             const Vec3 eye = to_rest(s_, p_, m, lv), along = mul_t(R, lv);  // the light in the rest frame
             const Vec3 eye_c = eye - E.centre;
-            for (int64_t e = 0; e < E.size_edges(); ++e) {
+            std::vector<int64_t> maybe;
+            contour_candidates(E, kind == LightKind::Point ? eye_c : along, kind == LightKind::Point, maybe);
+            for (int64_t e : maybe) {
                 int inside;
                 const bool contour = kind == LightKind::Point ? is_contour_from_point(E, e, eye_c, inside)
                                                               : is_contour_from_direction(E, e, along, inside);

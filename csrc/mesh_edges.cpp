@@ -217,6 +217,28 @@ MeshEdges build_mesh_edges(const std::vector<double>& vertices, const std::vecto
             out.planes[e].offset[k] = dot(out.planes[e].n[k], a - centre);
         }
     }
+    out.half_extent = out.point.empty() ? 0.0 : 0.5 * std::max({hi.x - lo.x, hi.y - lo.y, hi.z - lo.z});
+    {
+        MeshEdges::Planes32& q = out.planes32;
+        const size_t ne = out.planes.size();
+        for (int c = 0; c < 3; ++c) {
+            q.n0[c].assign(ne, 0.0f);
+            q.n1[c].assign(ne, 0.0f);
+        }
+        q.offset0.assign(ne, 0.0f);
+        q.offset1.assign(ne, 0.0f);
+        // (an open edge's second plane repeats its first, see `opposite`: its sides agree, so
+        // it is always a candidate, as it is always a contour)
+        for (size_t e = 0; e < ne; ++e) {
+            for (int k = 0; k < 2; ++k) {
+                const Vec3& n = out.planes[e].n[k];
+                const double norm1 = std::fabs(n.x) + std::fabs(n.y) + std::fabs(n.z);
+                if (!(norm1 > 0) || !std::isfinite(norm1)) continue;  // a degenerate face: left zero
+                for (int c = 0; c < 3; ++c) (k ? q.n1 : q.n0)[c][e] = static_cast<float>(n[c] / norm1);
+                (k ? q.offset1 : q.offset0)[e] = static_cast<float>(out.planes[e].offset[k] / norm1);
+            }
+        }
+    }
     int64_t count = 0;
     for (size_t t = 0; t < tris.size(); ++t) count += components.find(static_cast<int64_t>(t)) == static_cast<int64_t>(t);
     if (!closed || count != 1) return out;  // open, non-manifold or in pieces: can hide itself
@@ -268,6 +290,34 @@ MeshEdges build_mesh_edges(const std::vector<double>& vertices, const std::vecto
     }
     out.convex = true;
     return out;
+}
+
+void contour_candidates(const MeshEdges& E, const Vec3& eye, bool point, std::vector<int64_t>& out) {
+    // The scaled sides s_k = offset_k - n_k . eye (point) or n_k . eye (direction) have |n_k|_1 = 1
+    // and |offset_k| <= half_extent, so float32 computes them within 8 * 2^-24 (half_extent +
+    // |eye|_inf) of the double test's values: beyond `bound` their signs are the double test's.
+    const double eye_inf = std::max({std::fabs(eye.x), std::fabs(eye.y), std::fabs(eye.z)});
+    const float bound = static_cast<float>(1e-6 * ((point ? E.half_extent : 0.0) + eye_inf));
+    const float ex = static_cast<float>(eye.x), ey = static_cast<float>(eye.y), ez = static_cast<float>(eye.z);
+    const float with_offset = point ? 1.0f : 0.0f;  // a direction's sides are -s: the same test
+    const MeshEdges::Planes32& q = E.planes32;
+    const float *a0 = q.n0[0].data(), *a1 = q.n0[1].data(), *a2 = q.n0[2].data(), *o0 = q.offset0.data();
+    const float *b0 = q.n1[0].data(), *b1 = q.n1[1].data(), *b2 = q.n1[2].data(), *o1 = q.offset1.data();
+    constexpr int64_t kChunk = 1024;
+    int8_t maybe[kChunk];  // a candidate unless both sides are clear of rounding and opposite
+    const int64_t n = E.size_edges();
+    for (int64_t e0 = 0; e0 < n; e0 += kChunk) {
+        const int64_t m = std::min(kChunk, n - e0);
+        for (int64_t i = 0; i < m; ++i) {
+            const int64_t e = e0 + i;
+            const float s0 = with_offset * o0[e] - (a0[e] * ex + a1[e] * ey + a2[e] * ez);
+            const float s1 = with_offset * o1[e] - (b0[e] * ex + b1[e] * ey + b2[e] * ez);
+            // (a product that underflows to 0 only keeps an edge: the double test decides it)
+            maybe[i] = static_cast<int8_t>((std::fabs(s0) <= bound) | (std::fabs(s1) <= bound) | (s0 * s1 >= 0.0f));
+        }
+        for (int64_t i = 0; i < m; ++i)
+            if (maybe[i]) out.push_back(e0 + i);
+    }
 }
 
 }  // namespace tigd

@@ -41,6 +41,13 @@ struct MeshEdges {
         double offset[2];
     };
     std::vector<FacePlanes> planes;
+    // The same planes scaled to a unit 1-norm normal, in float32, one array per component:
+    // the scan of every edge for contours reads half the bytes, in SIMD lanes (contour_candidates).
+    struct Planes32 {
+        std::vector<float> n0[3], n1[3], offset0, offset1;
+    };
+    Planes32 planes32;
+    double half_extent = 0;          // largest |p - centre| per axis over the welded points
     int64_t size_edges() const { return static_cast<int64_t>(vertex.size() / 2); }
     Vec3 end(int64_t e, int k) const { return point[vertex[2 * e + k]]; }
     Vec3 opposite_point(int64_t e, int k) const { return point[opposite[2 * e + k]]; }
@@ -73,5 +80,11 @@ inline bool is_contour_from_direction(const MeshEdges& E, int64_t e, const Vec3&
     const MeshEdges::FacePlanes& f = E.planes[e];
     return contour_from_sides(E, e, dot(f.n[0], direction), dot(f.n[1], direction), inside);
 }
+
+// Every edge that is_contour_from_point (or, with `point` false, is_contour_from_direction,
+// `eye` then the direction) could accept, in increasing order: all contours, and the few
+// edges whose float32 test lies within rounding of a sign change (open boundaries and
+// degenerate faces among them, whose scaled planes are zero). Callers decide each in double.
+void contour_candidates(const MeshEdges& E, const Vec3& eye, bool point, std::vector<int64_t>& out);
 
 }  // namespace tigd

@@ -161,3 +161,50 @@ def test_contour_edges_match_the_textbook_test():
     assert bunny.bvh.num_open_edges == 0
     assert e.edges["primary_edges"] == _contour_count(bunny, eye) > 100
     assert e.edges["shadow_edges"] == _contour_count(bunny, light) > 100
+
+
+def _prefilter_cases():
+    import trimesh
+
+    bunny = torchigd.Mesh.load(os.path.join(os.path.dirname(__file__), "..", "examples", "data", "bunny.obj"))
+    box = trimesh.creation.box().subdivide().subdivide()
+    sheet = (box.vertices * [1.0, 1.0, 0.0], box.faces)  # a box pressed flat: folds of 180 degrees, zero sides
+    g = np.stack(np.meshgrid(np.arange(6.0), np.arange(6.0), indexing="ij"), -1).reshape(-1, 2)
+    quads = [(i * 6 + j, i * 6 + j + 1, (i + 1) * 6 + j + 1, (i + 1) * 6 + j) for i in range(5) for j in range(5)]
+    open_grid = (np.c_[g, 0.1 * np.sin(g.sum(1))], [f for a, b, c, d in quads for f in ((a, b, c), (a, c, d))])
+    degenerate = (np.r_[bunny.vertices, bunny.vertices[:1]], np.r_[bunny.faces, [[0, 1, len(bunny.vertices)]]])
+    return {
+        "bunny": bunny,
+        "bunny tiny and far away": torchigd.Mesh(bunny.vertices * 1e-6 + 1e3, bunny.faces),
+        "sheet folded onto itself": torchigd.Mesh(*sheet),
+        "open grid": torchigd.Mesh(*open_grid),
+        "with a zero-area face": torchigd.Mesh(*degenerate),
+    }
+
+
+@pytest.mark.parametrize("name", ["bunny", "bunny tiny and far away", "sheet folded onto itself", "open grid",
+                                  "with a zero-area face"])
+def test_contour_prefilter_keeps_every_contour(name):
+    """The float32 prefilter of the contour scan (csrc/mesh_edges.cpp: contour_candidates) drops
+    only edges the double test rejects: the same contours as testing every edge, from eyes far,
+    near, inside, on vertices and on face planes (where a side is exactly zero), and along
+    directions; and it leaves few edges for the double test."""
+    mesh = _prefilter_cases()[name]
+    v = mesh.vertices
+    lo, hi = v.min(0), v.max(0)
+    centre, size = (lo + hi) / 2, float(np.linalg.norm(hi - lo))
+    rng = np.random.default_rng(7)
+    eyes = [centre + size * d * r for r in (0.3, 1.0, 3.0, 1e4) for d in rng.normal(size=(4, 3))]
+    eyes += [v[i] for i in rng.integers(0, len(v), 6)]                      # on vertices: sides exactly 0
+    eyes += [v[f].mean(0) + 2.0 * (v[f[1]] - v[f[0]]) for f in mesh.faces[rng.integers(0, len(mesh.faces), 6)]]
+    tested = []
+    for eye in eyes:
+        got, n = mesh.bvh.contour_edges(np.asarray(eye, float), True, True)
+        want, _ = mesh.bvh.contour_edges(np.asarray(eye, float), True, False)
+        assert got == want
+        tested.append(n)
+    for d in list(rng.normal(size=(6, 3))) + [np.array([0.0, 0.0, 1.0]), np.array([1e-9, 0.0, 0.0])]:
+        got, _ = mesh.bvh.contour_edges(d, False, True)
+        assert got == mesh.bvh.contour_edges(d, False, False)[0]
+    if name == "bunny":  # seen from outside, the double test sees a few per cent of the edges
+        assert np.median(tested) < 0.1 * mesh.bvh.num_edges
