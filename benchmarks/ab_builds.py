@@ -11,7 +11,8 @@ internals id, and its package is loaded as torchigd_base), and then
  2. alternates the base, the current build and the bare-Embree probe, and prints
     per mesh and size the minima as ratios to the probe and the median of the
     per-repetition ratio current/base with its quartiles (pairing the runs
-    cancels the machine's slow drifts).
+    cancels the machine's slow drifts); "boundary samples" is the boundary
+    terms' planning and sampling alone (torchigd.explain).
 A development tool: it prints and writes nothing. Example:
     python benchmarks/ab_builds.py --base HEAD~1 --sizes 64,256
 """
@@ -99,6 +100,9 @@ def time_pair(pkgs, labels, name, size, reps):
         for terms in ("interior", "auto"):
             runs[(label, "fwd+bwd " + terms)] = lambda pkg=pkg, s=(mesh, cam, lights), terms=terms: \
                 render_and_grad(pkg, *s, terms)
+        # the boundary terms' planning and sampling alone (explain traces every edge sample once)
+        runs[(label, "boundary samples")] = lambda pkg=pkg, mesh=mesh, cam=cam, lights=lights: pkg.explain(
+            mesh, cam, {"translation": torch.zeros(3, requires_grad=True)}, lights=lights, spp=16, terms="auto")
     times = {k: [] for k in runs}
     for f in runs.values():  # warm-up
         f()
@@ -109,7 +113,7 @@ def time_pair(pkgs, labels, name, size, reps):
             times[k].append(time.perf_counter() - t0)
     p = min(times["probe"])
     print(f"{size}² {name} (probe {p * 1e3:.2f} ms)")
-    for what in ("forward", "fwd+bwd interior", "fwd+bwd auto"):
+    for what in ("forward", "fwd+bwd interior", "fwd+bwd auto", "boundary samples"):
         a, b = np.array(times[(labels[0], what)]), np.array(times[(labels[1], what)])
         q = np.percentile(b / a, [25, 50, 75])
         print(f"  {what:17s} / probe: {labels[0]} {a.min() / p:.3f}, {labels[1]} {b.min() / p:.3f};"
