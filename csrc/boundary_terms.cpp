@@ -42,7 +42,9 @@ constexpr double kShadowOversampling = 4.0;
 // so the estimate stays unbiased; only its noise moves between edges.
 constexpr double kShadowPilotFloor = 0.25;
 constexpr int64_t kBatch = int64_t{1} << 16;  // samples traced, used and dropped at a time: memory stays bounded
-constexpr int kChunk = 256;
+// Samples claimed by a thread at a time: small, so that a few hundred (the pilots, or a small
+// image's samples) still spread evenly over the threads; results come back in sample order.
+constexpr int kChunk = 32;
 constexpr uint64_t kPrimaryStream = 0x9C6E8F1D2A3B4C5Dull, kShadowStream = 0x1F2E3D4C5B6A7988ull,
                    kIntersectionStream = 0x5A17C3E9B2D4F601ull;
 
