@@ -1,7 +1,9 @@
 """Rotations as torch code: axis-angle <-> matrix, batched over leading
 dimensions, differentiable, stable near 0 and near pi. ``params["rotation"]``
 and ``params["camera_rotation"]`` are axis-angle vectors (radians); these
-bring rotation matrices from OpenCV, scipy or PyTorch3D to that form."""
+bring rotation matrices from OpenCV, scipy or PyTorch3D to that form.
+The render itself turns them into matrices with ``rotation_matrices``: the
+same formula, in one autograd node (the C++ kernel computes R and dR/dw)."""
 from __future__ import annotations
 
 import torch
