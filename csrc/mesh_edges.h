@@ -83,8 +83,9 @@ inline bool is_contour_from_direction(const MeshEdges& E, int64_t e, const Vec3&
 
 // Every edge that is_contour_from_point (or, with `point` false, is_contour_from_direction,
 // `eye` then the direction) could accept, in increasing order: all contours, and the few
-// edges whose float32 test lies within rounding of a sign change (open boundaries and
-// degenerate faces among them, whose scaled planes are zero). Callers decide each in double.
+// edges whose float32 test lies within rounding of a sign change; open boundaries (whose
+// two planes agree) and degenerate faces (whose scaled plane is zero) are always among them.
+// Callers decide each in double.
 void contour_candidates(const MeshEdges& E, const Vec3& eye, bool point, std::vector<int64_t>& out);
 
 }  // namespace tigd
