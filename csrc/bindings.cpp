@@ -294,24 +294,14 @@ PYBIND11_MODULE(_tracer, m) {
             return a;
         }, "the welded vertex id of every vertex")
         .def("contour_edges", [](const MeshBVH& m, DArray eye, bool point, bool prefilter) {
-            // the edges is_contour_from_point / _direction accepts, through the float32 prefilter
-            // the boundary terms use or by testing every edge (tests compare the two)
+            // the contour edges as the boundary terms find them (through the float32 prefilter),
+            // or by testing every edge (tests compare the two)
             const MeshEdges& E = m.edges();
             const Vec3 v = ParamSet::load_vec(data_of(eye, 3, "eye"));
-            const Vec3 eye_c = point ? v - E.centre : v;
-            std::vector<int64_t> maybe, out;
-            if (prefilter) {
-                contour_candidates(E, eye_c, point, maybe);
-            } else {
-                maybe.resize(E.size_edges());
-                for (int64_t e = 0; e < E.size_edges(); ++e) maybe[e] = e;
-            }
-            for (int64_t e : maybe) {
-                int inside;
-                if (point ? is_contour_from_point(E, e, eye_c, inside) : is_contour_from_direction(E, e, eye_c, inside))
-                    out.push_back(e);
-            }
-            return py::make_tuple(out, maybe.size());
+            std::vector<int64_t> out;
+            const size_t tested = for_each_contour(E, point ? v - E.centre : v, point,
+                                                   [&](int64_t e, int) { out.push_back(e); }, prefilter);
+            return py::make_tuple(out, tested);
         }, py::arg("eye"), py::arg("point") = true, py::arg("prefilter") = true,
            "contour edges seen from a point (rest frame) or along a direction, and how many edges were tested in double")
         .def_property_readonly("is_convex", [](const MeshBVH& m) { return m.edges().convex; },

@@ -413,11 +413,7 @@ void BoundaryTerms::plan_primary() {
         if (!Settings::selected(s_.primary_meshes, m)) continue;
         const MeshEdges& E = top_.mesh(m).edges();
         const Vec3 eye_c = to_rest(s_, p_, m, c_.tc) - E.centre;
-        std::vector<int64_t> maybe;
-        contour_candidates(E, eye_c, true, maybe);
-        for (int64_t e : maybe) {
-            int inside;
-            if (!is_contour_from_point(E, e, eye_c, inside)) continue;
+        for_each_contour(E, eye_c, true, [&](int64_t e, int inside) {
             Candidate c;
             c.inside = inside;
             c.mesh = m;
@@ -425,10 +421,10 @@ void BoundaryTerms::plan_primary() {
             c.a = E.end(e, 0);
             c.b = E.end(e, 1);
             const Vec3 wa = to_world(s_, p_, m, c.a), wb = to_world(s_, p_, m, c.b);
-            if (!frame_in_image(c_, wa, wb, s_.ray_eps(m), c)) continue;
+            if (!frame_in_image(c_, wa, wb, s_.ray_eps(m), c)) return;
             cands.push_back(c);
             ends.push_back({wa, wb});
-        }
+        });
     }
     drop_coincident(cands, ends);
     double length = 0;
@@ -570,13 +566,8 @@ void BoundaryTerms::plan_shadows() {
             const Mat3 R = p_.mesh_R(m);
             const Vec3 eye = to_rest(s_, p_, m, lv), along = mul_t(R, lv);  // the light in the rest frame
             const Vec3 eye_c = eye - E.centre;
-            std::vector<int64_t> maybe;
-            contour_candidates(E, kind == LightKind::Point ? eye_c : along, kind == LightKind::Point, maybe);
-            for (int64_t e : maybe) {
-                int inside;
-                const bool contour = kind == LightKind::Point ? is_contour_from_point(E, e, eye_c, inside)
-                                                              : is_contour_from_direction(E, e, along, inside);
-                if (!contour) continue;
+            const bool point = kind == LightKind::Point;
+            for_each_contour(E, point ? eye_c : along, point, [&](int64_t e, int inside) {
                 Candidate c;
                 c.inside = inside;
                 c.mesh = m;
@@ -585,20 +576,20 @@ void BoundaryTerms::plan_shadows() {
                 c.a = E.end(e, 0);
                 c.b = E.end(e, 1);
                 const Vec3 mid = 0.5 * (c.a + c.b), ab = c.b - c.a;
-                const Vec3 ray = kind == LightKind::Point ? mid - eye : along;  // from the light through the edge
+                const Vec3 ray = point ? mid - eye : along;  // from the light through the edge
                 const double rl = length(ray);
-                if (!(rl > 0)) continue;
+                if (!(rl > 0)) return;
                 const Vec3 perp = ab - (dot(ab, ray) / (rl * rl)) * ray;
                 const double lp = length(perp);
                 // samples in proportion to the angle the edge subtends at a point light,
                 // to its width across the rays of a directional one
-                c.weight = kind == LightKind::Point ? lp / rl : lp;
-                if (!(c.weight > 0) || !std::isfinite(c.weight)) continue;
+                c.weight = point ? lp / rl : lp;
+                if (!(c.weight > 0) || !std::isfinite(c.weight)) return;
                 const double cam_dist = std::max(length(to_world(s_, p_, m, mid) - c_.tc), s_.ray_eps(m));
                 budget += lp * c_.intr.fx / cam_dist;
                 cands.push_back(c);
                 ends.push_back({to_world(s_, p_, m, c.a), to_world(s_, p_, m, c.b)});
-            }
+            });
         }
         drop_coincident(cands, ends);
         shadow_[l]->cands = std::move(cands);  // stratified by guide_shadows

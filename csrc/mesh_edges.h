@@ -88,4 +88,25 @@ inline bool is_contour_from_direction(const MeshEdges& E, int64_t e, const Vec3&
 // Callers decide each in double.
 void contour_candidates(const MeshEdges& E, const Vec3& eye, bool point, std::vector<int64_t>& out);
 
+// f(e, inside) for every contour edge seen from a point (`eye`: minus E.centre) or, with
+// `point` false, along a direction (`eye`: the direction), in increasing order: the
+// candidates of the float32 prefilter decided in double. `prefilter` false tests every
+// edge in double instead (the same edges; tests compare the two). Returns how many
+// edges the double test saw.
+template <class F>
+inline size_t for_each_contour(const MeshEdges& E, const Vec3& eye, bool point, F&& f, bool prefilter = true) {
+    std::vector<int64_t> maybe;
+    if (prefilter) {
+        contour_candidates(E, eye, point, maybe);
+    } else {
+        maybe.resize(static_cast<size_t>(E.size_edges()));
+        for (int64_t e = 0; e < E.size_edges(); ++e) maybe[static_cast<size_t>(e)] = e;
+    }
+    for (int64_t e : maybe) {
+        int inside;
+        if (point ? is_contour_from_point(E, e, eye, inside) : is_contour_from_direction(E, e, eye, inside)) f(e, inside);
+    }
+    return maybe.size();
+}
+
 }  // namespace tigd
