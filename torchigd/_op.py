@@ -16,6 +16,7 @@ the backward frees it, and all kept hits together never exceed
 """
 from __future__ import annotations
 
+import functools
 import inspect
 import itertools
 import threading
@@ -26,9 +27,10 @@ from typing import NamedTuple
 import numpy as np
 import torch
 from torch import Tensor
-import torch.autograd.forward_ad as _forward_ad
 
 from . import _checks
+from .params import _forward_ad_active
+from .params import _is_transformed as _wrapped  # a tensor wrapped by torch.func
 
 F64 = torch.float64
 FILTERS = {"box": 0, "tent": 1, "gaussian": 2}
@@ -113,9 +115,6 @@ _caches: "OrderedDict[int, tuple]" = OrderedDict()  # token -> (SampleCache, its
 _cached = [0]  # their bytes, all together
 _records: "weakref.WeakValueDictionary[int, object]" = weakref.WeakValueDictionary()
 _record_ids = itertools.count(1)
-# Settings without a boundary choice, by (config, seed, scene_grad): a render loop makes the same ones
-_settings_made: "OrderedDict[tuple, object]" = OrderedDict()
-_SETTINGS_KEPT = 32
 
 
 def register_records(samples) -> int:
@@ -171,28 +170,20 @@ def _tracer():
 
 # ---- the kernels' work, on concrete tensors ---------------------------------------------------------
 
-_bounds_made: dict = {}
-
-
+@functools.lru_cache(maxsize=64)
 def _check_bounds(shapes: tuple):
     """Per value of the TENSORS arrays (of these shapes) laid end to end, the lowest and highest
     it may be (_BOUNDS, _NON_NEGATIVE, focal lengths > 0; finite elsewhere): _Call._check in one pass."""
-    made = _bounds_made.get(shapes)
-    if made is None:
-        lo, hi = [], []
-        for k, shape in zip(TENSORS, shapes):
-            n = int(np.prod(shape))
-            limit = _BOUNDS.get(k, np.finfo(np.float64).max)  # the largest finite value: inf fails
-            low = np.full(shape, 0.0 if k in _NON_NEGATIVE else -limit)
-            if k == "intr":
-                low[..., :2] = np.nextafter(0.0, 1.0)  # focal lengths: positive
-            lo.append(low.reshape(n))
-            hi.append(np.full(n, limit))
-        made = (np.concatenate(lo), np.concatenate(hi))
-        if len(_bounds_made) > 64:
-            _bounds_made.clear()
-        _bounds_made[shapes] = made
-    return made
+    lo, hi = [], []
+    for k, shape in zip(TENSORS, shapes):
+        n = int(np.prod(shape))
+        limit = _BOUNDS.get(k, np.finfo(np.float64).max)  # the largest finite value: inf fails
+        low = np.full(shape, 0.0 if k in _NON_NEGATIVE else -limit)
+        if k == "intr":
+            low[..., :2] = np.nextafter(0.0, 1.0)  # focal lengths: positive
+        lo.append(low.reshape(n))
+        hi.append(np.full(n, limit))
+    return np.concatenate(lo), np.concatenate(hi)
 
 
 class _Call:
@@ -290,33 +281,8 @@ class _Call:
         if boundary and c.terms != "interior":  # terms="interior" chooses no boundary term: the same Settings
             from .terms import choose_for_call
 
-            return self._make_settings(choose_for_call(self), scene_grad)
-        key = (c, self.seed, scene_grad)
-        with _lock:
-            made = _settings_made.get(key)
-            if made is not None:
-                _settings_made.move_to_end(key)
-                return made
-        made = self._make_settings(None, scene_grad)
-        with _lock:
-            _settings_made[key] = made
-            while len(_settings_made) > _SETTINGS_KEPT:
-                _settings_made.popitem(last=False)
-        return made
-
-    def _make_settings(self, choice, scene_grad: bool):
-        c = self.config
-        return _tracer().Settings(
-            width=c.width, height=c.height, filter=c.filter, spp=c.spp, seed=self.seed & (2**64 - 1),
-            channels=c.flags(), light_kinds=list(c.light_kinds), pivots=np.stack([m.pivot for m in self.meshes]),
-            mesh_size=[m.size for m in self.meshes], light_rmin_rel=LIGHT_RMIN_REL, ray_eps_rel=RAY_EPS_REL,
-            grazing_cos=GRAZING_COS, threads=c.threads, mesh_grad=[1 if g else 0 for g in c.mesh_grad],
-            scene_grad=scene_grad, primary_edges=bool(choice and choice.primary),
-            shadow_edges=bool(choice and choice.shadow), edge_spp=float(c.edge_spp),
-            primary_meshes=_mask(choice.primary_meshes if choice else None),
-            shadow_meshes=_mask(choice.shadow_meshes if choice else None),
-            intersection_pairs=[i for pair in (choice.intersections if choice else []) for i in pair],
-            sampler=c.sampler)
+            return _make_settings(c, self.seed, self.meshes, choose_for_call(self), scene_grad)
+        return _settings_without_choice(c, self.seed, scene_grad)
 
     def bvhs(self):
         return [m.bvh for m in self.meshes]
@@ -326,6 +292,29 @@ class _Call:
         if samples is None:
             raise ValueError("samples: the traced samples no longer exist")
         return samples.records
+
+
+def _make_settings(c: Config, seed: int, meshes, choice, scene_grad: bool):
+    return _tracer().Settings(
+        width=c.width, height=c.height, filter=c.filter, spp=c.spp, seed=seed & (2**64 - 1),
+        channels=c.flags(), light_kinds=list(c.light_kinds), pivots=np.stack([m.pivot for m in meshes]),
+        mesh_size=[m.size for m in meshes], light_rmin_rel=LIGHT_RMIN_REL, ray_eps_rel=RAY_EPS_REL,
+        grazing_cos=GRAZING_COS, threads=c.threads, mesh_grad=[1 if g else 0 for g in c.mesh_grad],
+        scene_grad=scene_grad, primary_edges=bool(choice and choice.primary),
+        shadow_edges=bool(choice and choice.shadow), edge_spp=float(c.edge_spp),
+        primary_meshes=_mask(choice.primary_meshes if choice else None),
+        shadow_meshes=_mask(choice.shadow_meshes if choice else None),
+        intersection_pairs=[i for pair in (choice.intersections if choice else []) for i in pair],
+        sampler=c.sampler)
+
+
+@functools.lru_cache(maxsize=32)
+def _settings_without_choice(c: Config, seed: int, scene_grad: bool):
+    """Settings with no boundary term, kept: a render loop asks for the same ones (meshes are
+    immutable and their uids never reused, so the config names them)."""
+    from .scene import mesh_by_uid
+
+    return _make_settings(c, seed, [mesh_by_uid(u) for u in c.mesh_ids], None, scene_grad)
 
 
 def _mask(flags):
@@ -584,11 +573,6 @@ class _NoSecondOrder(torch.autograd.Function):
         return _NoSecondOrder.apply(g, *anchors), in_dims[0]
 
 
-def _wrapped(x) -> bool:
-    try:
-        return bool(torch._C._functorch.is_functorch_wrapped_tensor(x))
-    except AttributeError:  # pragma: no cover
-        return False
 
 
 def _forward_transforms() -> int:
@@ -697,7 +681,7 @@ for _fn in (Estimator.forward, _NoSecondOrder.forward):
 
 def apply(config: Config, seed: int, keep: bool, inputs):
     """((B, V, H, W, C) image, ids, token) = the estimator at ``inputs``."""
-    if (not keep and not torch.compiler.is_compiling() and _forward_ad._current_level < 0
+    if (not keep and not torch.compiler.is_compiling() and not _forward_ad_active()
             and not any(x.requires_grad or _wrapped(x) for x in inputs)):  # nothing can be differentiated: no node
         return _eager_forward(config, seed, keep, inputs)
     if torch.compiler.is_compiling():

@@ -42,10 +42,12 @@ would overflow raises.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
 import torch
+import torch.autograd.forward_ad as fwAD
 
 from . import _checks
 from .rotations import rotation_matrices
@@ -89,15 +91,18 @@ def _is_transformed(x) -> bool:
         return False
 
 
+def _forward_ad_active() -> bool:
+    """Whether an eager forward-mode AD level (torch.autograd.forward_ad.dual_level) is open."""
+    return getattr(fwAD, "_current_level", -1) >= 0
+
+
 def _tracked(x) -> bool:
     """Whether a gradient (reverse or forward mode) may flow through x."""
-    import torch.autograd.forward_ad as fwAD
-
     if torch.compiler.is_compiling() or _is_transformed(x):
         return True
     if x.requires_grad:
         return True
-    return getattr(fwAD, "_current_level", -1) >= 0 and fwAD.unpack_dual(x).tangent is not None
+    return _forward_ad_active() and fwAD.unpack_dual(x).tangent is not None
 
 
 def _rows_tracked(x, count: int) -> list:
@@ -244,16 +249,13 @@ def _constant_rgb(value) -> torch.Tensor:
         raise ValueError(f"background: must be non-negative, got {values}")
     if torch.compiler.is_compiling():
         return torch.tensor(values, dtype=F64)
-    key = tuple(values)
-    kept = _rgb_kept.get(key)
-    if kept is None:
-        if len(_rgb_kept) >= 64:
-            _rgb_kept.clear()
-        kept = _rgb_kept[key] = torch.tensor(values, dtype=F64)
-    return kept
+    return _rgb_tensor(tuple(values))
 
 
-_rgb_kept: dict = {}  # constant backgrounds as tensors, by value (read only, like _SceneConstants)
+@functools.lru_cache(maxsize=64)
+def _rgb_tensor(values: tuple) -> torch.Tensor:
+    """A constant background as a tensor, kept by value (read only, like _SceneConstants)."""
+    return torch.tensor(values, dtype=F64)
 
 
 def result_dtype(values) -> torch.dtype:

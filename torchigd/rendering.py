@@ -19,7 +19,7 @@ import torch
 from . import _checks, _op
 from ._op import FILTERS, OUTPUTS, SAMPLERS, Config
 from .camera import Camera
-from .params import resolve
+from .params import _is_transformed, resolve
 from .scene import as_light_list, as_mesh_list
 from .terms import check_terms
 
@@ -165,12 +165,6 @@ def render(meshes, cam, params=None, *, lights=(), spp=16, seed=0, filter="gauss
         _warn_if_nothing_visible(img, r, config)
     out = _split(img, ids, config, r.batched, views, r.device)
     return out if outputs is not None else out["rgb"]
-
-
-def _is_transformed(x) -> bool:
-    from .params import _is_transformed as wrapped
-
-    return wrapped(x)
 
 
 def _warn_if_nothing_visible(img, r, config):

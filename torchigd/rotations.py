@@ -109,16 +109,10 @@ class _Rodrigues(torch.autograd.Function):
 def rotation_matrices(w: torch.Tensor) -> torch.Tensor:
     """axis_angle_to_matrix for the render's params: the same values, in one autograd node when w
     is a plain CPU float64 tensor in eager mode (the torch formula under torch.compile and torch.func)."""
-    from .params import _is_transformed
+    from .params import _forward_ad_active, _is_transformed
 
     if torch.compiler.is_compiling() or _is_transformed(w) or w.device.type != "cpu" or w.dtype != torch.float64:
         return axis_angle_to_matrix(w)
     if not w.requires_grad and not _forward_ad_active():
         return _rodrigues_kernel(w)[0]
     return _Rodrigues.apply(w)
-
-
-def _forward_ad_active() -> bool:
-    import torch.autograd.forward_ad as fwAD
-
-    return getattr(fwAD, "_current_level", -1) >= 0
