@@ -274,15 +274,16 @@ class _Call:
 
     def settings(self, boundary: bool):
         """The C++ Settings of this call; `boundary`: with the boundary terms' choice (the backward's).
-        Those without a choice depend only on the config, seed and scene_grad: made once and kept."""
+        They depend only on the config, seed, scene_grad and that choice: made once and kept."""
         c = self.config
         scene_grad = self.needs is None or any(self.needs[i] for i, k in enumerate(TENSORS)
                                                if k in ("light_vec", "light_I", "cam_R", "cam_t", "intr", "background"))
+        choice = None
         if boundary and c.terms != "interior":  # terms="interior" chooses no boundary term: the same Settings
             from .terms import choose_for_call
 
-            return _make_settings(c, self.seed, self.meshes, choose_for_call(self), scene_grad)
-        return _settings_without_choice(c, self.seed, scene_grad)
+            choice = _choice_key(choose_for_call(self))
+        return _kept_settings(c, self.seed, scene_grad, choice)
 
     def bvhs(self):
         return [m.bvh for m in self.meshes]
@@ -294,27 +295,30 @@ class _Call:
         return samples.records
 
 
-def _make_settings(c: Config, seed: int, meshes, choice, scene_grad: bool):
-    return _tracer().Settings(
-        width=c.width, height=c.height, filter=c.filter, spp=c.spp, seed=seed & (2**64 - 1),
-        channels=c.flags(), light_kinds=list(c.light_kinds), pivots=np.stack([m.pivot for m in meshes]),
-        mesh_size=[m.size for m in meshes], light_rmin_rel=LIGHT_RMIN_REL, ray_eps_rel=RAY_EPS_REL,
-        grazing_cos=GRAZING_COS, threads=c.threads, mesh_grad=[1 if g else 0 for g in c.mesh_grad],
-        scene_grad=scene_grad, primary_edges=bool(choice and choice.primary),
-        shadow_edges=bool(choice and choice.shadow), edge_spp=float(c.edge_spp),
-        primary_meshes=_mask(choice.primary_meshes if choice else None),
-        shadow_meshes=_mask(choice.shadow_meshes if choice else None),
-        intersection_pairs=[i for pair in (choice.intersections if choice else []) for i in pair],
-        sampler=c.sampler)
+def _choice_key(choice) -> tuple:
+    """What of a TermChoice the C++ Settings take, hashable (its reasons are for explain only)."""
+    masks = tuple(None if m is None else tuple(m) for m in (choice.primary_meshes, choice.shadow_meshes))
+    return (choice.primary, choice.shadow) + masks + (tuple(choice.intersections),)
 
 
 @functools.lru_cache(maxsize=32)
-def _settings_without_choice(c: Config, seed: int, scene_grad: bool):
-    """Settings with no boundary term, kept: a render loop asks for the same ones (meshes are
-    immutable and their uids never reused, so the config names them)."""
+def _kept_settings(c: Config, seed: int, scene_grad: bool, choice):
+    """The Settings of a call, kept: a render loop asks for the same ones (meshes are immutable and
+    their uids never reused, so the config names them). `choice`: a _choice_key, or None for no
+    boundary term."""
     from .scene import mesh_by_uid
 
-    return _make_settings(c, seed, [mesh_by_uid(u) for u in c.mesh_ids], None, scene_grad)
+    primary, shadow, primary_meshes, shadow_meshes, crossing = choice or (False, False, None, None, ())
+    return _tracer().Settings(
+        width=c.width, height=c.height, filter=c.filter, spp=c.spp, seed=seed & (2**64 - 1),
+        channels=c.flags(), light_kinds=list(c.light_kinds),
+        pivots=np.stack([mesh_by_uid(u).pivot for u in c.mesh_ids]),
+        mesh_size=[mesh_by_uid(u).size for u in c.mesh_ids], light_rmin_rel=LIGHT_RMIN_REL,
+        ray_eps_rel=RAY_EPS_REL, grazing_cos=GRAZING_COS, threads=c.threads,
+        mesh_grad=[1 if g else 0 for g in c.mesh_grad], scene_grad=scene_grad, primary_edges=bool(primary),
+        shadow_edges=bool(shadow), edge_spp=float(c.edge_spp), primary_meshes=_mask(primary_meshes),
+        shadow_meshes=_mask(shadow_meshes), intersection_pairs=[i for pair in crossing for i in pair],
+        sampler=c.sampler)
 
 
 def _mask(flags):

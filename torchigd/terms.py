@@ -149,7 +149,8 @@ def choose(terms, meshes, lights, cameras, R, t, moving, rgb=True) -> TermChoice
     if terms == "interior":
         return TermChoice(False, False, ["terms='interior': boundary terms switched off"])
     casting = [(i, kind, vec) for i, kind, vec in lights if kind in (0, 1)]
-    placements = [_placed(meshes, Rb, tb) for Rb, tb in zip(R, t)]
+    # where the meshes are: only pairs of meshes use it (one mesh can hide or cross no other)
+    placements = [_placed(meshes, Rb, tb) for Rb, tb in zip(R, t)] if M > 1 else []
     if terms in ("all", "primary", "shadow"):
         shadow = terms != "primary" and bool(casting) and rgb
         crossing = [] if terms == "shadow" else sorted({(i, j) for placed in placements for i in range(M)
@@ -225,8 +226,8 @@ def choose_for_call(call) -> TermChoice:
     v = call.values
     c = call.config
     moving = {k for k, need in zip(TENSORS, call.needs or []) if need}
-    lights = [(l, kind, v["light_vec"][b, l].numpy()) for b in range(call.batch) for l, kind in enumerate(c.light_kinds)]
+    light_vec = v["light_vec"].numpy()  # numpy views: indexing them is cheaper than indexing tensors
+    lights = [(l, kind, light_vec[b, l]) for b in range(call.batch) for l, kind in enumerate(c.light_kinds)]
     cameras = v["cam_t"].reshape(-1, 3).numpy()
-    R = [r.numpy() for r in v["R"]]
-    t = [x.numpy() for x in v["t"]]
+    R, t = v["R"].numpy(), v["t"].numpy()
     return choose(c.terms, call.meshes, lights, cameras, R, t, moving, rgb="rgb" in c.outputs)
