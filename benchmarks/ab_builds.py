@@ -85,24 +85,24 @@ def check_bits(pkgs):
                   f"{'bit-identical' if same else 'differ by at most ' + ', '.join(f'{d:.3g}' for d in diffs)}")
 
 
-def time_pair(pkgs, labels, name, size, reps):
+def time_pair(pkgs, labels, name, size, reps, spp=16):
     from probe import BareEmbree
 
     scenes = [scene(p, name, size) for p in pkgs]
     mesh0, cam0, lights0 = scenes[0]
     probe = BareEmbree(mesh0.vertices, mesh0.faces)
-    runs = {"probe": lambda: probe.run(cam0, lights0[0].position, 16)}
+    runs = {"probe": lambda: probe.run(cam0, lights0[0].position, spp)}
     for label, pkg, (mesh, cam, lights) in zip(labels, pkgs, scenes):
         def fwd(pkg=pkg, mesh=mesh, cam=cam, lights=lights):
             with torch.no_grad():
-                pkg.render(mesh, cam, {}, lights=lights, spp=16)
+                pkg.render(mesh, cam, {}, lights=lights, spp=spp)
         runs[(label, "forward")] = fwd
         for terms in ("interior", "auto"):
             runs[(label, "fwd+bwd " + terms)] = lambda pkg=pkg, s=(mesh, cam, lights), terms=terms: \
-                render_and_grad(pkg, *s, terms)
+                render_and_grad(pkg, *s, terms, spp=spp)
         # the boundary terms' planning and sampling alone (explain traces every edge sample once)
         runs[(label, "boundary samples")] = lambda pkg=pkg, mesh=mesh, cam=cam, lights=lights: pkg.explain(
-            mesh, cam, {"translation": torch.zeros(3, requires_grad=True)}, lights=lights, spp=16, terms="auto")
+            mesh, cam, {"translation": torch.zeros(3, requires_grad=True)}, lights=lights, spp=spp, terms="auto")
     times = {k: [] for k in runs}
     for f in runs.values():  # warm-up
         f()
@@ -112,7 +112,7 @@ def time_pair(pkgs, labels, name, size, reps):
             f()
             times[k].append(time.perf_counter() - t0)
     p = min(times["probe"])
-    print(f"{size}² {name} (probe {p * 1e3:.2f} ms)")
+    print(f"{size}² {name}, {spp} spp (probe {p * 1e3:.2f} ms)")
     for what in ("forward", "fwd+bwd interior", "fwd+bwd auto", "boundary samples"):
         a, b = np.array(times[(labels[0], what)]), np.array(times[(labels[1], what)])
         q = np.percentile(b / a, [25, 50, 75])
@@ -126,6 +126,7 @@ def main():
     ap.add_argument("--sizes", default="64,256")
     ap.add_argument("--meshes", default="bunny,spot")
     ap.add_argument("--reps", type=int, default=20)
+    ap.add_argument("--spp", type=int, default=16, help="samples per pixel of the timed runs")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as scratch:
         print(f"building {args.base} ...", flush=True)
@@ -135,7 +136,7 @@ def main():
         check_bits(pkgs)
         for size in [int(s) for s in args.sizes.split(",")]:
             for name in args.meshes.split(","):
-                time_pair(pkgs, labels, name, size, args.reps)
+                time_pair(pkgs, labels, name, size, args.reps, args.spp)
 
 
 if __name__ == "__main__":

@@ -60,11 +60,11 @@ std::vector<ParamSet> gradient_tasks(int n, int threads, bool at_trace_pose, con
             ParamSet acc = t.zeros;
             SparseGrad sparse;
             try {
+                GradientRun run(t.c, at_trace_pose, w, t.grad_image, acc, agrad ? &sparse : nullptr);
                 hits(k, [&](const HitRecord& r) {
-                    if (!s.wants_grad(r.mesh)) return;  // a static mesh: its samples add nothing
-                    accumulate_gradient(evaluate_sample(r, t.c, at_trace_pose), r, t.c, w, t.grad_image, acc,
-                                        agrad ? &sparse : nullptr);
+                    if (s.wants_grad(r.mesh)) run.add(r);  // a static mesh: its samples add nothing
                 });
+                run.finish();
                 if (agrad) order.run(k, [&] { commit_sparse(sparse, *agrad); });
             } catch (...) {
                 order.abort();

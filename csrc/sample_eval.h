@@ -12,6 +12,7 @@
 #include <algorithm>
 #include <cmath>
 #include <memory>
+#include <new>
 #include <vector>
 
 #include "appearance.h"
@@ -81,9 +82,11 @@ inline double albedo_of(const SampleContext& c, int m, int ch) { return c.p.albe
 // `traced`: the world point, geometric normal and shading normal tracing just
 // computed (at the trace pose; the shading normal for its shadow rays), so
 // that they are not computed again.
-inline SampleEval evaluate_sample(const HitRecord& r, const SampleContext& c, bool at_trace_pose,
-                                  bool derivatives = true, const Vec3* traced = nullptr) {
-    SampleEval e;
+// Writes into `e` (a run of them is kept by GradientRun: no copy), which aliases no
+// argument (as a returned value would not: the compiler keeps its fields in registers).
+inline void evaluate_sample(SampleEval& __restrict e, const HitRecord& r, const SampleContext& c, bool at_trace_pose,
+                            bool derivatives = true, const Vec3* traced = nullptr) {
+    new (&e) SampleEval;  // default-initialised, like a local: the hot arrays are left unset
     const Settings& s = c.s;
     const int m = r.mesh;
     const MeshLook& look = c.look.of(m);
@@ -100,9 +103,9 @@ inline SampleEval evaluate_sample(const HitRecord& r, const SampleContext& c, bo
     e.xc = mul_t(c.Rc, e.xw - c.tc);
     e.nc = mul_t(c.Rc, e.nw);
     e.proj = project(c.intr, e.xc, e.nc, s.grazing_cos, derivatives || !at_trace_pose);
-    if (!e.proj.valid) return e;
+    if (!e.proj.valid) return;
     e.jr = at_trace_pose ? 1.0 : std::exp(log_area_jacobian(c.intr, e.xc, e.nc, e.proj, s.grazing_cos) - r.logJ0);
-    if (!std::isfinite(e.jr)) return e;
+    if (!std::isfinite(e.jr)) return;
     e.valid = true;
     e.ns_rest = r.n_rest;
     if (traced && !derivatives) {
@@ -157,6 +160,12 @@ inline SampleEval evaluate_sample(const HitRecord& r, const SampleContext& c, bo
         for (int k = 0; k < 3; ++k) e.value[chn.normal + k] = e.ns_w[k];
     if (chn.uv >= 0)
         for (int k = 0; k < 2; ++k) e.value[chn.uv + k] = e.uv[k];
+}
+
+inline SampleEval evaluate_sample(const HitRecord& r, const SampleContext& c, bool at_trace_pose,
+                                  bool derivatives = true, const Vec3* traced = nullptr) {
+    SampleEval e;
+    evaluate_sample(e, r, c, at_trace_pose, derivatives, traced);
     return e;
 }
 
@@ -184,16 +193,16 @@ struct SparseGrad {
 };
 
 // Reverse mode: out += d/dparams of sum_j,c grad_img[j,c] * R_j,c for this
-// sample (grad_img has the render's channels per pixel); texel and vertex
-// colour gradients go to `sparse`. Callers skip the samples of meshes that
-// Settings::wants_grad rules out before evaluating them (a static wall).
+// sample, given what it sees of grad_img (g: gather() with slopes, done for a
+// run of samples by GradientRun); texel and vertex colour gradients go to
+// `sparse`. Callers skip the samples of meshes that Settings::wants_grad rules
+// out before evaluating them (a static wall).
 inline void accumulate_gradient(const SampleEval& e, const HitRecord& r, const SampleContext& c, double weight,
-                                const double* grad_img, ParamSet& out, SparseGrad* sparse) {
+                                const Gathered& g, ParamSet& out, SparseGrad* sparse) {
     if (!e.valid) return;
     const Settings& s = c.s;
     const Channels& chn = s.channels;
     const int C = chn.count, m = r.mesh, v = c.view;
-    const Gathered g = gather(Footprint(s.filter, e.proj.u, e.proj.v), grad_img, s.width, s.height, C, true);
     const double k = weight * e.jr;
     double A[Channels::kMax], total = 0, ds_du = 0, ds_dv = 0;  // A_c = d s / d value_c
     for (int ch = 0; ch < C; ++ch) {
@@ -263,6 +272,83 @@ inline void accumulate_gradient(const SampleEval& e, const HitRecord& r, const S
     add_motion_gradient(c.p, v, m, e.y, r.n_rest, e.xw, e.nw, ds_dxw, Vec3{}, ds_dxc, ds_dnc, out);
     add_outer_to(out.R, m, ds_dns, e.ns_rest);  // the shading normal turns with the mesh
 }
+
+// The reverse mode over a stream of samples. A pixel's samples come in runs
+// (16 to a packet at spp >= 16, see Integrator::for_each_packet); a run is
+// evaluated, its gathers done together (gather_run: taps in SIMD lanes, the
+// pixel's window of grad_img read once), and then accumulated in sample order,
+// so the sums do not depend on the thread count. Call finish() at the end.
+class GradientRun {
+  public:
+    static constexpr int kRun = kWindowRun;
+    GradientRun(const SampleContext& c, bool at_trace_pose, double weight, const double* grad_img, ParamSet& out,
+                SparseGrad* sparse)
+        : c_(c), at_trace_pose_(at_trace_pose), weight_(weight), grad_(grad_img), out_(out), sparse_(sparse) {}
+
+    void add(const HitRecord& r) {
+        const int k = n_;
+        SampleEval& e = eval_[k];
+        evaluate_sample(e, r, c_, at_trace_pose_);
+        // an invalid sample adds nothing, nor one that reaches no pixel (it sees no gradient)
+        if (!e.valid || !within_images(e.proj.u) || !within_images(e.proj.v)) return;
+        const int px = floor_int(e.proj.u), py = floor_int(e.proj.v);
+        if (k && (px != px_ || py != py_)) {  // another pixel: the run so far first, then this one opens the next
+            flush();
+            eval_[0] = e;
+        }
+        px_ = px;
+        py_ = py;
+        rec_[n_++] = r;
+        if (n_ == kRun) flush();
+    }
+    void finish() {
+        if (n_) flush();
+    }
+
+  private:
+    void flush() {
+        const int n = n_, C = c_.s.channels.count, W = c_.s.width, H = c_.s.height;
+        n_ = 0;
+        alignas(64) double u[kRun], v[kRun], G[Channels::kMax][kRun], Gu[Channels::kMax][kRun],
+            Gv[Channels::kMax][kRun];
+        for (int i = 0; i < n; ++i) {
+            u[i] = eval_[i].proj.u;
+            v[i] = eval_[i].proj.v;
+        }
+        const Filter& f = c_.s.filter;
+        if (n == 1) {  // a pixel's samples a packet apart (spp < 16): one footprint, as in the boundary terms
+            const Gathered g = gather(Footprint(f, u[0], v[0]), grad_, W, H, C, true);
+            accumulate_gradient(eval_[0], rec_[0], c_, weight_, g, out_, sparse_);
+            return;
+        }
+        if (n <= 4) {  // four lanes
+            if (C == 3) gather_run<4, 3>(f, px_, py_, u, v, n, grad_, W, H, C, G, Gu, Gv);
+            else gather_run<4, 0>(f, px_, py_, u, v, n, grad_, W, H, C, G, Gu, Gv);
+        } else {
+            if (C == 3) gather_run<kRun, 3>(f, px_, py_, u, v, n, grad_, W, H, C, G, Gu, Gv);
+            else gather_run<kRun, 0>(f, px_, py_, u, v, n, grad_, W, H, C, G, Gu, Gv);
+        }
+        for (int i = 0; i < n; ++i) {
+            Gathered g;
+            for (int ch = 0; ch < C; ++ch) {
+                g.G[ch] = G[ch][i];
+                g.Gu[ch] = Gu[ch][i];
+                g.Gv[ch] = Gv[ch][i];
+            }
+            accumulate_gradient(eval_[i], rec_[i], c_, weight_, g, out_, sparse_);
+        }
+    }
+
+    const SampleContext& c_;
+    const bool at_trace_pose_;
+    const double weight_;
+    const double* grad_;
+    ParamSet& out_;
+    SparseGrad* sparse_;
+    int n_ = 0, px_ = 0, py_ = 0;
+    SampleEval eval_[kRun];
+    HitRecord rec_[kRun];
+};
 
 // Tangents of the appearance arrays along one direction (null: not moving).
 struct LookTangent {

@@ -139,38 +139,81 @@ inline Gathered gather(const Footprint& fp, const double* grad_image, int width,
 constexpr int kWindowRun = 16, kWindowMax = 5;
 using WindowTaps = double[kWindowMax][kWindowRun];
 
-// w[t][i]: the weight of sample i < n (at u[i]) in pixel x0 + t, t < 2b+1. All
-// kWindowRun lanes are computed (fixed-length loops vectorise fully); lanes
-// past n repeat sample n - 1 and are not read.
-inline void window_taps(const Filter& f, int x0, const double* u_in, int n, WindowTaps& w) {
+// w[t][i]: the weight of sample i < n (at u[i]) in pixel x0 + t, t < 2b+1, and with
+// kSlopes dw[t][i], its derivative along u. The first kLanes lanes are computed
+// (fixed-length loops vectorise fully); lanes past n repeat sample n - 1 and are not read.
+template <int kLanes = kWindowRun, bool kSlopes = false>
+inline void window_taps(const Filter& f, int x0, const double* u_in, int n, WindowTaps& w, WindowTaps* dw = nullptr) {
+    static_assert(kLanes <= kWindowRun, "window_taps: more lanes than a WindowTaps row");
     const int nw = 2 * f.band() + 1;
-    alignas(64) double u[kWindowRun];
-    for (int i = 0; i < kWindowRun; ++i) u[i] = u_in[i < n ? i : n - 1];
+    alignas(64) double u[kLanes];
+    for (int i = 0; i < kLanes; ++i) u[i] = u_in[i < n ? i : n - 1];
     if (f.kind != FilterKind::Gaussian) {
         for (int t = 0; t < nw; ++t)
-            for (int i = 0; i < n; ++i) {
-                double dw;
-                f.eval(x0 + t + 0.5 - u[i], w[t][i], dw);
+            for (int i = 0; i < kLanes; ++i) {  // every lane, as below: no lane left unset
+                double dws;
+                f.eval(x0 + t + 0.5 - u[i], w[t][i], dws);
+                if (kSlopes) (*dw)[t][i] = -dws;  // d/du of w(p + 0.5 - u)
             }
         return;
     }
     // the Gaussian's recurrence (Filter::gaussian_*) from the window's first pixel, all samples at
     // once; on a local copy of the filter, which the stores to w cannot alias (so the loops vectorise)
     const Filter g = f;
-    alignas(64) double s[kWindowRun], x[2 * kWindowRun], y[2 * kWindowRun];
-    for (int i = 0; i < kWindowRun; ++i) {
+    alignas(64) double s[kLanes], x[2 * kLanes], y[2 * kLanes];
+    for (int i = 0; i < kLanes; ++i) {
         s[i] = x0 + 0.5 - u[i];
-        g.gaussian_exponents(s[i], x[i], x[kWindowRun + i]);
+        g.gaussian_exponents(s[i], x[i], x[kLanes + i]);
     }
-    fast_exp_n<2 * kWindowRun>(x, y);
+    fast_exp_n<2 * kLanes>(x, y);
     double* e = y;
-    double* c = y + kWindowRun;
+    double* c = y + kLanes;
     for (int t = 0; t < nw; ++t) {
         double* wt = w[t];
-        for (int i = 0; i < kWindowRun; ++i) {
+        double* dwt = kSlopes ? (*dw)[t] : nullptr;
+        for (int i = 0; i < kLanes; ++i) {
             wt[i] = g.gaussian_weight(s[i], e[i]);
+            if (kSlopes) dwt[i] = g.gaussian_slope(s[i], e[i]);
             g.gaussian_next(e[i], c[i]);
             s[i] += 1.0;
+        }
+    }
+}
+
+// gather() with slopes for n <= kLanes samples inside pixel (px, py), together: their
+// taps in SIMD lanes (window_taps) and the image's window of that pixel read once.
+// G[c][i], Gu[c][i], Gv[c][i]: sample i's G_c and its derivatives along u and v (C
+// fixed at compile time when kC > 0).
+template <int kLanes, int kC>
+inline void gather_run(const Filter& f, int px, int py, const double* u, const double* v, int n,
+                       const double* grad_image, int width, int height, int C, double (*G)[kWindowRun],
+                       double (*Gu)[kWindowRun], double (*Gv)[kWindowRun]) {
+    if (kC > 0) C = kC;
+    const int b = f.band(), nw = 2 * b + 1, x0 = px - b, y0 = py - b;
+    for (int c = 0; c < C; ++c)
+        for (int i = 0; i < kLanes; ++i) G[c][i] = Gu[c][i] = Gv[c][i] = 0.0;
+    const int r0 = std::max(0, -y0), r1 = std::min(nw, height - y0);
+    const int c0 = std::max(0, -x0), c1 = std::min(nw, width - x0);
+    if (r0 >= r1 || c0 >= c1) return;
+    alignas(64) WindowTaps wx, dwx, wy, dwy;
+    window_taps<kLanes, true>(f, x0, u, n, wx, &dwx);
+    window_taps<kLanes, true>(f, y0, v, n, wy, &dwy);
+    for (int r = r0; r < r1; ++r) {
+        const double* row = grad_image + static_cast<size_t>(C) * (static_cast<size_t>(y0 + r) * width + x0);
+        for (int ch = 0; ch < C; ++ch) {
+            alignas(64) double R[kLanes] = {}, Q[kLanes] = {};  // sum over the row's pixels of g w_x, g dw_x
+            for (int col = c0; col < c1; ++col) {
+                const double g = row[C * col + ch];
+                for (int i = 0; i < kLanes; ++i) {
+                    R[i] += g * wx[col][i];
+                    Q[i] += g * dwx[col][i];
+                }
+            }
+            for (int i = 0; i < kLanes; ++i) {
+                G[ch][i] += wy[r][i] * R[i];
+                Gu[ch][i] += wy[r][i] * Q[i];
+                Gv[ch][i] += dwy[r][i] * R[i];
+            }
         }
     }
 }

@@ -39,6 +39,31 @@ def test_bunny_translation(bunny):
     _check(samples, {"translation": t})
 
 
+@pytest.mark.parametrize("filt", ["gaussian", "tent", "box"])
+@pytest.mark.parametrize("spp", [16, 20])
+def test_a_pixels_samples_gathered_together(bunny, filt, spp):
+    """At spp >= 16 a pixel's samples come in a row and their gathers are done together
+    (GradientRun: 16 lanes; at 20 spp a run of 16, then one of 4 in four lanes)."""
+    cam, lights = bunny_view(bunny, 8)
+    t = torch.tensor([0.003, -0.002, 0.004], dtype=F64)
+    w = torch.tensor([0.01, 0.02, -0.01], dtype=F64)
+    samples = torchigd.trace(bunny, cam, {"translation": t, "rotation": w}, lights=lights, spp=spp, filter=filt)
+    _check(samples, {"translation": t, "rotation": w})
+
+
+def test_a_pixels_samples_gathered_together_in_five_channels(bunny):
+    cam, lights = bunny_view(bunny, 8)
+    t = torch.tensor([0.003, -0.002, 0.004], dtype=F64, requires_grad=True)
+    outputs = ("rgb", "mask", "depth")
+    samples = torchigd.trace(bunny, cam, {"translation": t.detach()}, lights=lights, spp=16, outputs=outputs)
+
+    def f(x):
+        out = torchigd.shade(samples, {"translation": x}, outputs=outputs)
+        return torch.cat([out[k].reshape(8, 8, -1) for k in outputs], -1)
+
+    assert gradcheck(f, (t,), check_forward_ad=True)
+
+
 def test_two_meshes_move_separately(sphere):
     cam, lights = sphere_view(16)
     t = torch.tensor([[-0.8, 0.1, 0.0], [0.9, -0.2, -0.5]], dtype=F64)
