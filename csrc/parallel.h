@@ -148,8 +148,9 @@ inline void parallel_for_spawned(int n, int threads, const std::function<void(in
 
 // Worker threads kept from one call to the next: starting and joining threads
 // costs 20-80 us per call here, a tenth of a small render's backward, which
-// runs several parallel loops. One loop runs on the pool at a time. The pool
-// is never destroyed (its threads wait until the process exits) and a forked
+// runs several parallel loops. One loop runs on the pool at a time, with the
+// calling thread as one of its threads (waking it when the loop ends took a
+// context switch more). The pool is never destroyed (its threads wait until the process exits) and a forked
 // child, which inherits none of its threads, starts a new one.
 class WorkerPool {
   public:
@@ -179,21 +180,42 @@ class WorkerPool {
     }
     int size() const { return size_; }
 
-    // Runs task(0..n-1) on up to `threads` workers; false (nothing run) when the pool is busy.
+    // Runs task(0..n-1) on this thread and up to `threads` - 1 workers; false (nothing run)
+    // when the pool is busy. This thread works too: one wake-up fewer per loop, and no
+    // wake-up of this thread when the loop ends. Ctrl-C is polled between its tasks.
     bool try_run(int n, int threads, const std::function<void(int)>& task, const Poll& poll) {
         std::unique_lock<std::mutex> busy(busy_, std::try_to_lock);
         if (!busy.owns_lock()) return false;
         Job job;
         job.n = n;
-        job.limit = std::min({threads, n, size()});
+        job.limit = std::min({threads, n, size() + 1}) - 1;  // workers beside this thread
         job.task = &task;
         std::unique_lock<std::mutex> lock(mutex_);
         job_ = &job;
         ++generation_;
-        wake_.notify_all();
+        if (job.limit == 1) {
+            wake_.notify_one();
+        } else {
+            wake_.notify_all();
+        }
+        lock.unlock();
         bool cancelled = false;
+        try {
+            for (int i = job.next++; i < n && !job.stop; i = job.next++) {
+                task(i);
+                if (poll.stop_requested()) {
+                    cancelled = true;
+                    job.stop = true;
+                }
+            }
+        } catch (...) {
+            std::lock_guard<std::mutex> relock(mutex_);
+            if (!job.error) job.error = std::current_exception();
+            job.stop = true;
+        }
+        lock.lock();
         // done when every task is claimed (or the loop stopped) and no worker is inside it
-        while (!((job.next >= n || job.stop) && job.inside == 0 && (job.joined > 0 || job.stop))) {
+        while (!((job.next >= n || job.stop) && job.inside == 0)) {
             done_.wait_for(lock, Poll::kInterval);
             if (!cancelled && !job.stop) {
                 lock.unlock();
@@ -268,12 +290,21 @@ class WorkerPool {
     uint64_t generation_ = 0;
 };
 
+// task(0..n-1) on up to `threads` threads (0: every core); Ctrl-C (poll) is honoured between tasks.
+// The tasks must not depend on the thread they run on: a single one runs on the calling thread.
 inline void parallel_for(int n, int threads, const std::function<void(int)>& task, const Poll& poll) {
     if (n <= 0) return;
     poll.check();
     threads = std::min(resolve_threads(threads), n);
-    WorkerPool* pool = threads <= 1 ? nullptr : WorkerPool::get();
-    if (pool && threads <= pool->size() && pool->try_run(n, threads, task, poll)) return;
+    if (threads <= 1) {  // one task (one image to assemble) or one thread asked for: on this thread, no wake-up
+        for (int i = 0; i < n; ++i) {
+            task(i);
+            if (i + 1 < n) poll.check();
+        }
+        return;
+    }
+    WorkerPool* pool = WorkerPool::get();
+    if (pool && threads <= pool->size() + 1 && pool->try_run(n, threads, task, poll)) return;
     parallel_for_spawned(n, threads, task, poll);
 }
 
