@@ -184,8 +184,12 @@ class WorkerPool {
     // when the pool is busy. This thread works too: one wake-up fewer per loop, and no
     // wake-up of this thread when the loop ends. Ctrl-C is polled between its tasks.
     bool try_run(int n, int threads, const std::function<void(int)>& task, const Poll& poll) {
+        // a task of this thread's own loop asking for another: busy (and try_lock on a mutex
+        // this thread holds would be undefined)
+        if (owner_.load() == std::this_thread::get_id()) return false;
         std::unique_lock<std::mutex> busy(busy_, std::try_to_lock);
         if (!busy.owns_lock()) return false;
+        const Owner mark(owner_);
         Job job;
         job.n = n;
         job.limit = std::min({threads, n, size() + 1}) - 1;  // workers beside this thread
@@ -232,6 +236,12 @@ class WorkerPool {
     }
 
   private:
+    // The thread running the pool's current loop (cleared when it ends, even by an exception).
+    struct Owner {
+        std::atomic<std::thread::id>& id;
+        explicit Owner(std::atomic<std::thread::id>& i) : id(i) { id.store(std::this_thread::get_id()); }
+        ~Owner() { id.store(std::thread::id()); }
+    };
     struct Job {
         int n = 0, limit = 0, joined = 0, inside = 0;
         std::atomic<int> next{0};
@@ -288,6 +298,7 @@ class WorkerPool {
     std::condition_variable wake_, done_;
     Job* job_ = nullptr;
     uint64_t generation_ = 0;
+    std::atomic<std::thread::id> owner_{};
 };
 
 // task(0..n-1) on up to `threads` threads (0: every core); Ctrl-C (poll) is honoured between tasks.
