@@ -150,8 +150,9 @@ inline void parallel_for_spawned(int n, int threads, const std::function<void(in
 // costs 20-80 us per call here, a tenth of a small render's backward, which
 // runs several parallel loops. One loop runs on the pool at a time, with the
 // calling thread as one of its threads (waking it when the loop ends took a
-// context switch more). The pool is never destroyed (its threads wait until the process exits) and a forked
-// child, which inherits none of its threads, starts a new one.
+// context switch more). The pool is never destroyed (its threads wait until
+// the process exits) and a forked child, which inherits none of its threads,
+// starts a new one.
 class WorkerPool {
   public:
     // The process's pool, or nullptr when its threads cannot be started.
