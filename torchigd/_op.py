@@ -309,12 +309,12 @@ def _kept_settings(c: Config, seed: int, scene_grad: bool, choice):
     from .scene import mesh_by_uid
 
     primary, shadow, primary_meshes, shadow_meshes, crossing = choice or (False, False, None, None, ())
+    meshes = [mesh_by_uid(u) for u in c.mesh_ids]
     return _tracer().Settings(
         width=c.width, height=c.height, filter=c.filter, spp=c.spp, seed=seed & (2**64 - 1),
-        channels=c.flags(), light_kinds=list(c.light_kinds),
-        pivots=np.stack([mesh_by_uid(u).pivot for u in c.mesh_ids]),
-        mesh_size=[mesh_by_uid(u).size for u in c.mesh_ids], light_rmin_rel=LIGHT_RMIN_REL,
-        ray_eps_rel=RAY_EPS_REL, grazing_cos=GRAZING_COS, threads=c.threads,
+        channels=c.flags(), light_kinds=list(c.light_kinds), pivots=np.stack([m.pivot for m in meshes]),
+        mesh_size=[m.size for m in meshes], light_rmin_rel=LIGHT_RMIN_REL, ray_eps_rel=RAY_EPS_REL,
+        grazing_cos=GRAZING_COS, threads=c.threads,
         mesh_grad=[1 if g else 0 for g in c.mesh_grad], scene_grad=scene_grad, primary_edges=bool(primary),
         shadow_edges=bool(shadow), edge_spp=float(c.edge_spp), primary_meshes=_mask(primary_meshes),
         shadow_meshes=_mask(shadow_meshes), intersection_pairs=[i for pair in crossing for i in pair],
@@ -575,8 +575,6 @@ class _NoSecondOrder(torch.autograd.Function):
     @staticmethod
     def vmap(info, in_dims, g, *anchors):
         return _NoSecondOrder.apply(g, *anchors), in_dims[0]
-
-
 
 
 def _forward_transforms() -> int:
