@@ -13,11 +13,23 @@
 namespace tigd {
 
 namespace {
-constexpr int kBandRows = 8;   // rows of samples per task
+constexpr int kBandRows = 8;   // rows of samples per task (at most: see band_rows)
 constexpr int kPacket = 4;     // 4x4 pixels per packet of 16 rays
+// Samples a task holds at most, unless one row alone holds more: at thousands of spp a band of
+// kBandRows rows took a good part of a second, and Ctrl-C is honoured between tasks.
+constexpr int64_t kTaskSamples = int64_t{1} << 20;
 constexpr int kRecordChunk = 4096;
 constexpr int kTangentsPerPass = 16;  // sample_eval.h: splat_tangent's kMaxK
 constexpr size_t kPrefetchAhead = 8;  // kept hits between a texel prefetch and its use
+
+// Rows of samples per task: kBandRows, fewer where that would exceed kTaskSamples (whole
+// packets: below 16 spp a packet spans kPacket rows).
+int band_rows(const Settings& s, int band_px) {
+    const int64_t per_row = std::max<int64_t>(1, static_cast<int64_t>(s.width + 2 * band_px) * s.spp);
+    const int64_t step = s.spp >= 16 ? 1 : kPacket;
+    const int64_t fit = kTaskSamples / per_row / step * step;
+    return static_cast<int>(std::max(step, std::min<int64_t>(kBandRows, fit)));
+}
 
 // Fills a packet of primary rays from the camera centre through (us, vs).
 void make_primary_packet(const SampleContext& c, const double* us, const double* vs, RTCRayHit16& rh, Vec3* dirs) {
@@ -128,13 +140,14 @@ void splat_strips(const Settings& s, int images, int stride, const std::vector<i
 
 Integrator::Integrator(const MeshList& meshes, const Settings& settings, const std::vector<ParamSet>& params,
                        const Appearance& look)
-    : meshes_(meshes), s_(settings), p_(params), look_(look), band_px_(settings.filter.band()) {
+    : meshes_(meshes), s_(settings), p_(params), look_(look), band_px_(settings.filter.band()),
+      band_rows_(band_rows(settings, band_px_)) {
     for (const ParamSet& p : p_) tops_.emplace_back(new TopLevel(meshes, p, settings.pivots));
 }
 
 int Integrator::num_bands() const {
     const int rows = s_.height + 2 * band_px_;
-    return (rows + kBandRows - 1) / kBandRows;
+    return (rows + band_rows_ - 1) / band_rows_;
 }
 
 int Integrator::num_tasks() const {
@@ -142,7 +155,7 @@ int Integrator::num_tasks() const {
 }
 
 size_t Integrator::max_hit_bytes() const {
-    const size_t per_task = static_cast<size_t>(kBandRows) * (s_.width + 2 * band_px_) * s_.spp;
+    const size_t per_task = static_cast<size_t>(band_rows_) * (s_.width + 2 * band_px_) * s_.spp;
     return static_cast<size_t>(num_tasks()) * ((per_task + kHitBlock - 1) / kHitBlock) * kHitBlock * sizeof(HitRecord);
 }
 
@@ -163,8 +176,8 @@ void Integrator::splat_tasks(int stride, const std::function<void(int, const dou
     std::vector<std::pair<int, int>> rows(n);
     std::vector<int> image_of(n);
     for (int k = 0; k < n; ++k) {
-        const int band = k % nb, y0 = -band_px_ + band * kBandRows;
-        rows[k] = {y0 - band_px_, y0 + kBandRows + band_px_};
+        const int band = k % nb, y0 = -band_px_ + band * band_rows_;
+        rows[k] = {y0 - band_px_, y0 + band_rows_ + band_px_};
         image_of[k] = k / nb;
     }
     splat_strips(s_, n / std::max(nb, 1), stride, image_of, rows, base, f, poll, out64, out32);
@@ -274,8 +287,8 @@ template <class PacketFn>
 void Integrator::for_each_packet(int band, PacketFn&& fn) const {
     const int b = band_px_;
     const int x0 = -b, x1 = s_.width + b;
-    const int y0 = -b + band * kBandRows;
-    const int y1 = std::min(y0 + kBandRows, s_.height + b);
+    const int y0 = -b + band * band_rows_;
+    const int y1 = std::min(y0 + band_rows_, s_.height + b);
     const uint64_t ext_w = static_cast<uint64_t>(x1 - x0);
     alignas(64) int valid[16];
     double us[16], vs[16];

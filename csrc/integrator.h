@@ -96,6 +96,7 @@ class Integrator {
     const Appearance& look_;
     std::vector<std::unique_ptr<TopLevel>> tops_;  // one per batch element
     int band_px_;  // pixels of margin outside the image
+    int band_rows_;  // rows of samples per task (integrator.cpp: band_rows)
 };
 
 // shade(): the same three modes over stored records (element 0, one list per view).
