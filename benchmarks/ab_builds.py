@@ -66,10 +66,11 @@ def scene(pkg, name, size):
     return {"bunny": scaled_bunny_scene, "spot": spot_scene}[name](size, lib=pkg)[:3]
 
 
-def render_and_grad(pkg, mesh, cam, lights, terms, spp=16, dtype=torch.float32):
+def render_and_grad(pkg, mesh, cam, lights, terms, spp=16, dtype=torch.float32, threads=None):
     t = torch.zeros(3, dtype=dtype, requires_grad=True)
     w = torch.zeros(3, dtype=dtype, requires_grad=True)
-    img = pkg.render(mesh, cam, {"translation": t, "rotation": w}, lights=lights, spp=spp, terms=terms)
+    img = pkg.render(mesh, cam, {"translation": t, "rotation": w}, lights=lights, spp=spp, terms=terms,
+                     threads=threads)
     (img * torch.linspace(0, 1, img.numel(), dtype=img.dtype).reshape(img.shape)).sum().backward()
     return [img.detach().numpy(), t.grad.numpy(), w.grad.numpy()]
 
@@ -85,7 +86,7 @@ def check_bits(pkgs):
                   f"{'bit-identical' if same else 'differ by at most ' + ', '.join(f'{d:.3g}' for d in diffs)}")
 
 
-def time_pair(pkgs, labels, name, size, reps, spp=16):
+def time_pair(pkgs, labels, name, size, reps, spp=16, threads=None):
     from probe import BareEmbree
 
     scenes = [scene(p, name, size) for p in pkgs]
@@ -95,14 +96,15 @@ def time_pair(pkgs, labels, name, size, reps, spp=16):
     for label, pkg, (mesh, cam, lights) in zip(labels, pkgs, scenes):
         def fwd(pkg=pkg, mesh=mesh, cam=cam, lights=lights):
             with torch.no_grad():
-                pkg.render(mesh, cam, {}, lights=lights, spp=spp)
+                pkg.render(mesh, cam, {}, lights=lights, spp=spp, threads=threads)
         runs[(label, "forward")] = fwd
         for terms in ("interior", "auto"):
             runs[(label, "fwd+bwd " + terms)] = lambda pkg=pkg, s=(mesh, cam, lights), terms=terms: \
-                render_and_grad(pkg, *s, terms, spp=spp)
+                render_and_grad(pkg, *s, terms, spp=spp, threads=threads)
         # the boundary terms' planning and sampling alone (explain traces every edge sample once)
         runs[(label, "boundary samples")] = lambda pkg=pkg, mesh=mesh, cam=cam, lights=lights: pkg.explain(
-            mesh, cam, {"translation": torch.zeros(3, requires_grad=True)}, lights=lights, spp=spp, terms="auto")
+            mesh, cam, {"translation": torch.zeros(3, requires_grad=True)}, lights=lights, spp=spp, terms="auto",
+            threads=threads)
     times = {k: [] for k in runs}
     for f in runs.values():  # warm-up
         f()
@@ -127,6 +129,8 @@ def main():
     ap.add_argument("--meshes", default="bunny,spot")
     ap.add_argument("--reps", type=int, default=20)
     ap.add_argument("--spp", type=int, default=16, help="samples per pixel of the timed runs")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="threads of the timed renders (default: all cores; 1 is the least noisy; the probe uses all)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as scratch:
         print(f"building {args.base} ...", flush=True)
@@ -136,7 +140,7 @@ def main():
         check_bits(pkgs)
         for size in [int(s) for s in args.sizes.split(",")]:
             for name in args.meshes.split(","):
-                time_pair(pkgs, labels, name, size, args.reps, args.spp)
+                time_pair(pkgs, labels, name, size, args.reps, args.spp, args.threads)
 
 
 if __name__ == "__main__":

@@ -87,14 +87,16 @@ inline void corner_lerp(const T* data, int k, uint32_t f, double b1, double b2, 
     for (int i = 0; i < k; ++i) out[i] = b0 * c[i] + b1 * c[k + i] + b2 * c[2 * k + i];
 }
 
-// Starts loading the texels a hit on face f at (b1, b2) will be shaded with:
-// a large texture's texels are cache misses, and tracing the hit's shadow
-// rays first gives them time to arrive (no effect on any value).
+// Starts loading the texels of taps `t`: a large texture's texels are cache
+// misses, and tracing the hit's shadow rays first gives them time to arrive
+// (no effect on any value).
+inline void prefetch_texels(const MeshLook& look, const TexelTaps& t) {
+    for (int k = 0; k < t.count; ++k) __builtin_prefetch(look.texel_address(3 * static_cast<size_t>(t.index[k])));
+}
 inline void prefetch_texels(const MeshLook& look, uint32_t f, float b1, float b2) {
     double uv[2];
     corner_lerp(look.corner_uv, 2, f, b1, b2, uv);
-    const TexelTaps t = texel_taps(look, uv[0], uv[1]);
-    for (int k = 0; k < t.count; ++k) __builtin_prefetch(look.texel_address(3 * static_cast<size_t>(t.index[k])));
+    prefetch_texels(look, texel_taps(look, uv[0], uv[1]));
 }
 
 // Hanika's shadow-terminator offset ("Hacking the shadow terminator", 2021):

@@ -61,6 +61,15 @@ MeshBVH::MeshBVH(const double* vertices, int64_t num_vertices, const int64_t* fa
       vertices_(vertices, vertices + 3 * num_vertices),
       faces_(3 * num_faces) {
     for (int64_t i = 0; i < 3 * num_faces; ++i) faces_[i] = static_cast<uint32_t>(faces[i]);
+    unit_normals_.assign(3 * num_faces, 0.0);
+    for (int64_t f = 0; f < num_faces; ++f) {
+        Vec3 x, n;
+        surface(static_cast<uint32_t>(f), 0, 0, x, n);
+        const double len = length(n);
+        if (!(len > 0) || !std::isfinite(len)) continue;
+        const Vec3 u = (1.0 / len) * n;  // the arithmetic make_hit_record had
+        for (int k = 0; k < 3; ++k) unit_normals_[3 * f + k] = u[k];
+    }
     RTCGeometry geom = rtcNewGeometry(device_->get(), RTC_GEOMETRY_TYPE_TRIANGLE);
     float* vb = static_cast<float*>(rtcSetNewGeometryBuffer(geom, RTC_BUFFER_TYPE_VERTEX, 0, RTC_FORMAT_FLOAT3,
                                                             3 * sizeof(float), num_vertices));

@@ -49,6 +49,16 @@ class MeshBVH {
     // unnormalised normal (zero for a degenerate face).
     void surface(uint32_t f, double b1, double b2, Vec3& point, Vec3& normal) const;
     Vec3 vertex(uint32_t i) const { return {vertices_[3 * i], vertices_[3 * i + 1], vertices_[3 * i + 2]}; }
+    // The rest-frame point at barycentrics (b1, b2) of face f (as surface()).
+    Vec3 point(uint32_t f, double b1, double b2) const {
+        const uint32_t* fv = face(f);
+        return (1.0 - b1 - b2) * vertex(fv[0]) + b1 * vertex(fv[1]) + b2 * vertex(fv[2]);
+    }
+    // Face f's unit normal (surface()'s, normalised; kept: every camera hit needs it), or
+    // zero for a degenerate face.
+    Vec3 unit_normal(uint32_t f) const {
+        return {unit_normals_[3 * f], unit_normals_[3 * f + 1], unit_normals_[3 * f + 2]};
+    }
     const uint32_t* face(uint32_t f) const { return &faces_[3 * f]; }
     const std::vector<double>& vertices() const { return vertices_; }
     // Edges and their faces; built on first use (only the boundary terms need them).
@@ -62,6 +72,7 @@ class MeshBVH {
     RTCScene scene_ = nullptr;
     std::vector<double> vertices_;
     std::vector<uint32_t> faces_;
+    std::vector<double> unit_normals_;
     mutable std::once_flag edges_once_;
     mutable MeshEdges edges_;
 };

@@ -21,11 +21,10 @@ namespace tigd {
 // (world). False for a degenerate face (treated as a miss).
 inline bool make_hit_record(const TopLevel& top, const Settings& s, const ParamSet& p, unsigned m, unsigned f,
                             double b1, double b2, const Vec3& view_dir, HitRecord& rec, Vec3& xw, Vec3& nw) {
-    Vec3 x, n;
-    top.mesh(m).surface(f, b1, b2, x, n);
-    const double len = length(n);
-    if (!(len > 0) || !std::isfinite(len)) return false;
-    n = (1.0 / len) * n;
+    const MeshBVH& mesh = top.mesh(m);
+    Vec3 n = mesh.unit_normal(f);
+    if (n.x == 0 && n.y == 0 && n.z == 0) return false;
+    const Vec3 x = mesh.point(f, b1, b2);
     const int mi = static_cast<int>(m);
     const Mat3 R = p.mesh_R(mi);
     const Vec3 pivot = ParamSet::load_vec(&s.pivots[3 * m]);

@@ -33,9 +33,35 @@ int band_rows(const Settings& s, int band_px) {
 
 // Fills a packet of primary rays from the camera centre through (us, vs).
 void make_primary_packet(const SampleContext& c, const double* us, const double* vs, RTCRayHit16& rh, Vec3* dirs) {
+    // camera_ray_dir and mul written out lane by lane, one field at a time: the loops vectorise
+    const Intrinsics& k = c.intr;
+    const double(&R)[3][3] = c.Rc.m;
+    double x[16], y[16];
     for (int i = 0; i < 16; ++i) {
-        dirs[i] = mul(c.Rc, camera_ray_dir(c.intr, us[i], vs[i]));
-        set_hit_lane(rh, i, c.tc, dirs[i]);
+        x[i] = (us[i] - k.cx) / k.fx;
+        y[i] = (vs[i] - k.cy) / k.fy;
+    }
+    for (int i = 0; i < 16; ++i) {
+        dirs[i].x = R[0][0] * x[i] + R[0][1] * y[i] + R[0][2];
+        dirs[i].y = R[1][0] * x[i] + R[1][1] * y[i] + R[1][2];
+        dirs[i].z = R[2][0] * x[i] + R[2][1] * y[i] + R[2][2];
+    }
+    const float ox = static_cast<float>(c.tc.x), oy = static_cast<float>(c.tc.y), oz = static_cast<float>(c.tc.z);
+    for (int i = 0; i < 16; ++i) {
+        rh.ray.org_x[i] = ox;
+        rh.ray.org_y[i] = oy;
+        rh.ray.org_z[i] = oz;
+        rh.ray.dir_x[i] = static_cast<float>(dirs[i].x);
+        rh.ray.dir_y[i] = static_cast<float>(dirs[i].y);
+        rh.ray.dir_z[i] = static_cast<float>(dirs[i].z);
+        rh.ray.tnear[i] = 0.0f;
+        rh.ray.tfar[i] = std::numeric_limits<float>::infinity();
+        rh.ray.time[i] = 0.0f;
+        rh.ray.mask[i] = 0xFFFFFFFFu;
+        rh.ray.id[i] = i;
+        rh.ray.flags[i] = 0;
+        rh.hit.geomID[i] = RTC_INVALID_GEOMETRY_ID;
+        rh.hit.instID[0][i] = RTC_INVALID_GEOMETRY_ID;
     }
 }
 
@@ -199,8 +225,7 @@ void Integrator::trace_packet(const Task& t, const int* valid, const double* us,
 
     // per-band scratch (see trace_band): no per-packet zeroing of these arrays
     HitRecord* rec = scratch.rec;
-    Vec3* xw = scratch.xw;
-    Vec3* nw = scratch.nw;
+    Traced* tr = scratch.traced;
     int* hit = scratch.hit;
     bool smooth = false;
     for (int i = 0; i < 16; ++i) {
@@ -224,25 +249,27 @@ void Integrator::trace_packet(const Task& t, const int* valid, const double* us,
             if (!std::isfinite(rec[i].logJ0)) continue;
         }
         const MeshLook& look = look_.of(static_cast<int>(m));
-        if (look.textured()) prefetch_texels(look, rec[i].face, rec[i].b1, rec[i].b2);
+        if (look.corner_uv) corner_lerp(look.corner_uv, 2, rec[i].face, rec[i].b1, rec[i].b2, tr[i].uv);
+        if (look.textured()) {
+            tr[i].taps = texel_taps(look, tr[i].uv[0], tr[i].uv[1]);
+            prefetch_texels(look, tr[i].taps);
+        }
         smooth |= look.smooth();
-        xw[i] = xwi;
-        nw[i] = nwi;
+        tr[i].xw = xwi;
+        tr[i].nw = nwi;
+        tr[i].ns_w = nwi;
         hit[i] = -1;
     }
 
     // smooth meshes shade with their interpolated normal, and start shadow rays at the terminator point
-    Vec3 *ns_buf = scratch.ns, *start_buf = scratch.start;
-    const Vec3 *ns_w = nw, *start = xw;
+    Vec3* start_buf = scratch.start;
     if (smooth) {
         for (int i = 0; i < 16; ++i) {
             if (!hit[i]) continue;
             const int m = rec[i].mesh;
             shading_frame(*meshes_[m], look_.of(m), rec[i], p.mesh_R(m), ParamSet::load_vec(&s_.pivots[3 * m]),
-                          p.mesh_t(m), xw[i], nw[i], ns_buf[i], start_buf[i]);
+                          p.mesh_t(m), tr[i].xw, tr[i].nw, tr[i].ns_w, start_buf[i]);
         }
-        ns_w = ns_buf;
-        start = start_buf;
     }
     for (int l = 0; l < p.num_lights; ++l) {
         RTCRay16 sr;
@@ -251,7 +278,8 @@ void Integrator::trace_packet(const Task& t, const int* valid, const double* us,
         for (int i = 0; i < 16; ++i) {
             svalid[i] = 0;
             if (!hit[i]) continue;
-            const ShadowRay r = shadow_ray(s_, p, rec[i].mesh, l, xw[i], nw[i], ns_w[i], start[i]);
+            const ShadowRay r =
+                shadow_ray(s_, p, rec[i].mesh, l, tr[i].xw, tr[i].nw, tr[i].ns_w, smooth ? start_buf[i] : tr[i].xw);
             if (r.always_lit) rec[i].visible |= uint64_t{1} << l;
             if (!r.needed) continue;  // light behind the surface: no contribution, no ray
             set_shadow_lane(sr, i, r.origin, r.dir, r.tnear, r.tfar);
@@ -265,14 +293,8 @@ void Integrator::trace_packet(const Task& t, const int* valid, const double* us,
         for (int i = 0; i < 16; ++i)
             if (svalid[i] && sr.tfar[i] >= 0) rec[i].visible |= (uint64_t{1} << l);
     }
-    Vec3 traced[3];
-    for (int i = 0; i < 16; ++i) {
-        if (!hit[i]) continue;
-        traced[0] = xw[i];
-        traced[1] = nw[i];
-        traced[2] = ns_w[i];
-        consume(rec[i], us[i], vs[i], traced);
-    }
+    for (int i = 0; i < 16; ++i)
+        if (hit[i]) consume(rec[i], us[i], vs[i], &tr[i]);
 }
 
 template <bool kStoreDensity, class Consume, class Miss>
@@ -357,7 +379,7 @@ void Integrator::task_hits(int k, const SampleCache* cache, Consume&& consume) c
             },
             consume);
     } else {
-        trace_band<false>(task(k), [&](const HitRecord& r, double, double, const Vec3*) { consume(r); },
+        trace_band<false>(task(k), [&](const HitRecord& r, double, double, const Traced*) { consume(r); },
                           [](int, double, double) {});
     }
 }
@@ -401,7 +423,7 @@ void Integrator::image(const Poll& poll, SampleCache* keep, ImageOut out) const 
             bool keeping = keep != nullptr;
             trace_band<false>(
                 t,
-                [&](const HitRecord& r, double u, double v, const Vec3* traced) {
+                [&](const HitRecord& r, double u, double v, const Traced* traced) {
                     if (keeping && hits.needs_block()) {
                         if (HitRecord* block = keep->take_block()) {
                             hits.add_block(block);
@@ -531,7 +553,7 @@ std::vector<std::vector<HitRecord>> Integrator::records(const Poll& poll,
     parallel_for(
         n, s_.threads,
         [&](int k) {
-            trace_band<true>(task(k), [&](const HitRecord& r, double, double, const Vec3*) { per_task[k].push_back(r); },
+            trace_band<true>(task(k), [&](const HitRecord& r, double, double, const Traced*) { per_task[k].push_back(r); },
                              [](int, double, double) {});
         },
         poll);

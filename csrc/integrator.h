@@ -35,8 +35,8 @@ struct AppearanceGrad {
 // Per-hit state of one packet between the primary and the shadow rays.
 struct PacketScratch {
     HitRecord rec[16];
-    Vec3 xw[16], nw[16];
-    Vec3 ns[16], start[16];  // smooth meshes: shading normal and shadow-ray start
+    Traced traced[16];
+    Vec3 start[16];  // smooth meshes: where shadow rays start
     int hit[16];
 };
 

@@ -45,6 +45,14 @@ struct SampleContext {
     double background(int c) const { return c < 3 && s.channels.rgb == 0 ? p.background[c] : 0.0; }
 };
 
+// What tracing a sample computed at the trace pose (integrator.cpp's packets),
+// so that the image's evaluation does not compute it again.
+struct Traced {
+    Vec3 xw, nw, ns_w;  // world point, geometric normal, shading normal (for its shadow rays)
+    double uv[2];       // meshes with uv: the sample's uv
+    TexelTaps taps;     // textured meshes: its texel taps (computed for their prefetch)
+};
+
 // A traced sample placed at the parameters being evaluated.
 struct SampleEval {
     bool valid = false;
@@ -79,13 +87,12 @@ inline double albedo_of(const SampleContext& c, int m, int ch) { return c.p.albe
 // `at_trace_pose`: p is the pose the sample was traced at (render), so
 // J_A / J_A0 = 1 without computing either. `derivatives` false: the image
 // alone will be made (no projection Jacobian, no area-term derivatives).
-// `traced`: the world point, geometric normal and shading normal tracing just
-// computed (at the trace pose; the shading normal for its shadow rays), so
-// that they are not computed again.
+// `traced`: what tracing just computed of the sample (at the trace pose), so
+// that it is not computed again.
 // Writes into `e` (a run of them is kept by GradientRun: no copy), which aliases no
 // argument (as a returned value would not: the compiler keeps its fields in registers).
 inline void evaluate_sample(SampleEval& __restrict e, const HitRecord& r, const SampleContext& c, bool at_trace_pose,
-                            bool derivatives = true, const Vec3* traced = nullptr) {
+                            bool derivatives = true, const Traced* traced = nullptr) {
     new (&e) SampleEval;  // default-initialised, like a local: the hot arrays are left unset
     const Settings& s = c.s;
     const int m = r.mesh;
@@ -93,15 +100,15 @@ inline void evaluate_sample(SampleEval& __restrict e, const HitRecord& r, const 
     const Vec3 pivot = ParamSet::load_vec(&s.pivots[3 * m]);
     e.y = r.x_rest - pivot;
     if (traced) {
-        e.xw = traced[0];
-        e.nw = traced[1];
+        e.xw = traced->xw;
+        e.nw = traced->nw;
     } else {
         const Mat3 R = c.p.mesh_R(m);
         e.xw = mul(R, e.y) + pivot + c.p.mesh_t(m);
         e.nw = mul(R, r.n_rest);
     }
     e.xc = mul_t(c.Rc, e.xw - c.tc);
-    e.nc = mul_t(c.Rc, e.nw);
+    if (derivatives || !at_trace_pose) e.nc = mul_t(c.Rc, e.nw);  // the image at the trace pose needs no nc
     e.proj = project(c.intr, e.xc, e.nc, s.grazing_cos, derivatives || !at_trace_pose);
     if (!e.proj.valid) return;
     e.jr = at_trace_pose ? 1.0 : std::exp(log_area_jacobian(c.intr, e.xc, e.nc, e.proj, s.grazing_cos) - r.logJ0);
@@ -109,7 +116,7 @@ inline void evaluate_sample(SampleEval& __restrict e, const HitRecord& r, const 
     e.valid = true;
     e.ns_rest = r.n_rest;
     if (traced && !derivatives) {
-        e.ns_w = traced[2];  // ns_rest stays geometric: only derivatives use it
+        e.ns_w = traced->ns_w;  // ns_rest stays geometric: only derivatives use it
     } else {
         if (look.smooth()) {
             double n[3];
@@ -123,9 +130,17 @@ inline void evaluate_sample(SampleEval& __restrict e, const HitRecord& r, const 
         }
         e.ns_w = look.smooth() ? mul(c.p.mesh_R(m), e.ns_rest) : e.nw;
     }
-    if (look.corner_uv) corner_lerp(look.corner_uv, 2, r.face, r.b1, r.b2, e.uv);
+    if (look.corner_uv) {
+        if (traced) {
+            e.uv[0] = traced->uv[0];
+            e.uv[1] = traced->uv[1];
+        } else {
+            corner_lerp(look.corner_uv, 2, r.face, r.b1, r.b2, e.uv);
+        }
+    }
     if (look.textured()) {
-        const TexelTaps t = texel_taps(look, e.uv[0], e.uv[1]);
+        TexelTaps own;
+        const TexelTaps& t = traced ? traced->taps : (own = texel_taps(look, e.uv[0], e.uv[1]));
         for (int ch = 0; ch < 3; ++ch) e.base[ch] = 0;
         for (int k = 0; k < t.count; ++k)
             for (int ch = 0; ch < 3; ++ch) e.base[ch] += t.w[k] * look.texel(3 * static_cast<size_t>(t.index[k]) + ch);
@@ -163,7 +178,7 @@ inline void evaluate_sample(SampleEval& __restrict e, const HitRecord& r, const 
 }
 
 inline SampleEval evaluate_sample(const HitRecord& r, const SampleContext& c, bool at_trace_pose,
-                                  bool derivatives = true, const Vec3* traced = nullptr) {
+                                  bool derivatives = true, const Traced* traced = nullptr) {
     SampleEval e;
     evaluate_sample(e, r, c, at_trace_pose, derivatives, traced);
     return e;

@@ -98,17 +98,17 @@ def _warn_once(key, message, stacklevel=3):
 
 
 def _split(img, ids, config: Config, batched: bool, views: bool, device):
-    """The kernels' (B, V, H, W, C) image as the user's tensor or dict of outputs."""
-    if not batched:
-        img, ids = img[0], (ids[0] if ids.numel() else ids)
-    if not views:
-        img, ids = img[:, 0] if batched else img[0], (ids if not ids.numel() else (ids[:, 0] if batched else ids[0]))
-    out, c = {}, 0
-    for o in config.outputs:
-        if o in _op.CHANNELS:
-            n = _op.CHANNELS[o]
-            out[o] = (img[..., c:c + n] if n > 1 else img[..., c]).to(device)
-            c += n
+    """The kernels' (B, V, H, W, C) image as the user's tensor or dict of outputs.
+
+    Views, squeezes and one split only: their backward passes reshape or concatenate the
+    gradient, where indexing (img[0], img[..., c]) would fill a zero image per output and copy."""
+    for dim, kept in ((1, views), (0, batched)):
+        if not kept:
+            img, ids = img.squeeze(dim), (ids.squeeze(dim) if ids.numel() else ids)
+    names = [o for o in config.outputs if o in _op.CHANNELS]
+    sizes = [_op.CHANNELS[o] for o in names]
+    parts = img.split(sizes, dim=-1) if len(sizes) > 1 else (img,)
+    out = {o: (x if n > 1 else x.squeeze(-1)).to(device) for o, n, x in zip(names, sizes, parts)}
     if ids.numel():
         out["mesh_id"], out["face_id"] = ids[..., 0].to(device), ids[..., 1].to(device)
     return out
@@ -168,12 +168,13 @@ def render(meshes, cam, params=None, *, lights=(), spp=16, seed=0, filter="gauss
 
 
 def _warn_if_nothing_visible(img, r, config):
-    bg = r.tensors[8].detach()
-    flat = img.detach()
+    # numpy on the image (see _op._forward_impl): no image-sized torch op, no OpenMP workers left spinning
+    flat = img.detach().numpy()
     if "rgb" in config.outputs:
-        same = torch.equal(flat[..., :3], bg.reshape(bg.shape[0], 1, 1, 1, 3).expand_as(flat[..., :3]).to(flat.dtype))
+        bg = r.tensors[8].detach().cpu().numpy().astype(flat.dtype).reshape(-1, 1, 1, 1, 3)
+        same = bool((flat[..., :3] == bg).all())
     else:
-        same = not bool(flat.abs().sum())
+        same = not flat.any()
     if same:
         _warn_once("nothing", "render: no mesh is visible in any pixel, so the gradient is zero: is the camera "
                    "looking away, or the object out of the frame (or behind the camera)?", stacklevel=4)
