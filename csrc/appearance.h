@@ -25,7 +25,24 @@ struct MeshLook {
     bool grad_texture = false, grad_vertex_color = false;  // gradients of those arrays are wanted
     bool smooth() const { return corner_normal != nullptr; }
     bool textured() const { return (texture != nullptr || texture32 != nullptr) && corner_uv != nullptr; }
-    double texel(size_t i) const { return texture ? texture[i] : static_cast<double>(texture32[i]); }
+    // out[ch] = sum_k w_k T[index_k][ch]: the texture's value at taps t (whichever precision it has:
+    // one branch a lookup, not one a texel channel)
+    template <class Taps>
+    void texel_sum(const Taps& t, double out[3]) const {
+        if (texture) {
+            add_taps(t, texture, out);
+        } else {
+            add_taps(t, texture32, out);
+        }
+    }
+    template <class Taps, class T>
+    static void add_taps(const Taps& t, const T* tex, double out[3]) {
+        for (int ch = 0; ch < 3; ++ch) out[ch] = 0;
+        for (int k = 0; k < t.count; ++k) {
+            const T* px = tex + 3 * static_cast<size_t>(t.index[k]);
+            for (int ch = 0; ch < 3; ++ch) out[ch] += t.w[k] * static_cast<double>(px[ch]);
+        }
+    }
     const void* texel_address(size_t i) const {
         return texture ? static_cast<const void*>(texture + i) : static_cast<const void*>(texture32 + i);
     }

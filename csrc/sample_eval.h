@@ -141,9 +141,7 @@ inline void evaluate_sample(SampleEval& __restrict e, const HitRecord& r, const 
     if (look.textured()) {
         TexelTaps own;
         const TexelTaps& t = traced ? traced->taps : (own = texel_taps(look, e.uv[0], e.uv[1]));
-        for (int ch = 0; ch < 3; ++ch) e.base[ch] = 0;
-        for (int k = 0; k < t.count; ++k)
-            for (int ch = 0; ch < 3; ++ch) e.base[ch] += t.w[k] * look.texel(3 * static_cast<size_t>(t.index[k]) + ch);
+        look.texel_sum(t, e.base);
     } else if (look.vertex_color) {
         const uint32_t* fv = c.meshes[m]->face(r.face);
         const double b[3] = {1.0 - r.b1 - r.b2, r.b1, r.b2};
