@@ -14,6 +14,7 @@
 #include <string>
 
 #include "embree_scene.h"
+#include "hit_record.h"
 #include "integrator.h"
 #include "ray_query.h"
 #include "rotation.h"
@@ -540,6 +541,27 @@ PYBIND11_MODULE(_tracer, m) {
         std::copy(hits.mesh.begin(), hits.mesh.end(), mesh.mutable_data());
         std::copy(hits.face.begin(), hits.face.end(), face.mutable_data());
         return py::make_tuple(t, mesh, face, bary);
+    });
+    // Tests: the boundary terms' single ray that passes by up to two faces of its own edge
+    // (SkipFaces). skip: (k, 2) rows of (mesh, face), k <= 2. Returns (hit, mesh, face, t).
+    m.def("first_hit_except", [](MeshList meshes, const py::dict& params, DArray pivots, DArray origin,
+                                 DArray direction, double tnear, double tfar, py::array_t<int64_t> skip) {
+        const std::vector<ParamSet> p = params_from(params, 1, "params");
+        check_meshes(meshes, p);
+        const double* o = data_of(origin, 3, "origin");
+        const double* d = data_of(direction, 3, "direction");
+        const std::vector<double> piv(data_of(pivots, 3 * p[0].num_meshes, "pivots"),
+                                      pivots.data() + 3 * p[0].num_meshes);
+        if (skip.ndim() != 2 || skip.shape(1) != 2 || skip.shape(0) > 2)
+            throw std::invalid_argument("skip: expected (k, 2) rows of (mesh, face), k <= 2");
+        SkipFaces faces;
+        for (py::ssize_t k = 0; k < skip.shape(0); ++k) {
+            faces.mesh[k] = static_cast<int>(skip.at(k, 0));
+            faces.face[k] = skip.at(k, 1);
+        }
+        const TopLevel top(meshes, p[0], piv);
+        const SingleHit h = first_hit_except(top, Vec3{o[0], o[1], o[2]}, Vec3{d[0], d[1], d[2]}, tnear, tfar, faces);
+        return py::make_tuple(h.hit, static_cast<int64_t>(h.mesh), static_cast<int64_t>(h.face), h.t);
     });
     m.def("filter_profile", [](int kind, DArray s) {
         const Filter f = Filter::make(kind);

@@ -258,3 +258,37 @@ def test_batched_params_get_the_boundary_terms_of_each_element():
     (torchigd.render(sc.meshes, sc.cam, {"translation": tb}, lights=sc.lights, spp=4) * w).sum().backward()
     for b in range(2):
         assert torch.allclose(tb.grad[b], singles[b], rtol=1e-12, atol=1e-15)
+
+
+def _first_hit_except(meshes, origin, direction, skip, tnear=0.0, tfar=np.inf):
+    """The boundary terms' single ray (csrc/hit_record.h) that passes through the faces in `skip`."""
+    from torchigd import _op
+    from torchigd.params import resolve
+
+    cam = torchigd.Camera(1, 1, 1.0, 1.0, 0.5, 0.5, np.eye(3), np.zeros(3))
+    r = resolve(None, meshes, [], [cam])
+    call = _op._Call(_op.Config(tuple(m._uid for m in meshes), (), 1, 1, 1, 2, ("rgb",), 0, "interior", 0.0,
+                                "float64"), 0, r.tensors, r.textures, r.vertex_colors)
+    return _op._tracer().first_hit_except(call.bvhs(), call.arrays(), np.stack([m.pivot for m in meshes]),
+                                          np.asarray(origin, float), np.asarray(direction, float), tnear, tfar,
+                                          np.asarray(skip, np.int64).reshape(-1, 2))
+
+
+def test_edge_rays_pass_through_the_faces_of_their_own_edge_only():
+    # two squares facing the ray, at z = 1 (faces 0, 1) and z = 2 (faces 2, 3); a second mesh of one
+    # square at z = 3: an edge's rays skip its own (mesh, face) pairs and nothing else
+    quad = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], float)
+    two = torchigd.Mesh(np.concatenate([quad + [0, 0, 1], quad + [0, 0, 2]]),
+                        np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]]))
+    far = torchigd.Mesh(quad + [0, 0, 3], np.array([[0, 1, 2], [0, 2, 3]]))
+    o, d = [0.3, -0.4, 0.0], [0.0, 0.0, 1.0]
+    hit, mesh, front, t = _first_hit_except([two, far], o, d, [])
+    assert hit and mesh == 0 and front in (0, 1) and t == pytest.approx(1.0)
+    hit, mesh, back, t = _first_hit_except([two, far], o, d, [[0, front]])
+    assert hit and mesh == 0 and back in (2, 3) and t == pytest.approx(2.0)
+    hit, mesh, _, t = _first_hit_except([two, far], o, d, [[0, front], [0, back]])
+    assert hit and mesh == 1 and t == pytest.approx(3.0)
+    # the same face index on another mesh is not skipped, nor is anything beyond tfar
+    hit, mesh, face, t = _first_hit_except([two, far], o, d, [[1, front]])
+    assert hit and (mesh, face) == (0, front)
+    assert not _first_hit_except([two, far], o, d, [[0, front], [0, back]], tfar=2.5)[0]
