@@ -226,10 +226,12 @@ void Integrator::trace_packet(const Task& t, const int* valid, const double* us,
     // per-band scratch (see trace_band): no per-packet zeroing of these arrays
     HitRecord* rec = scratch.rec;
     Traced* tr = scratch.traced;
-    int* hit = scratch.hit;
+    // the lanes that hit, in lane order: the loops below visit only them (most lanes of a
+    // packet beside a small object miss), and a packet of misses ends here
+    int* lanes = scratch.lanes;
+    int nh = 0;
     bool smooth = false;
     for (int i = 0; i < 16; ++i) {
-        hit[i] = 0;
         if (!valid[i]) continue;
         if (rh.hit.geomID[i] == RTC_INVALID_GEOMETRY_ID) {
             miss(i, us[i], vs[i]);
@@ -258,26 +260,25 @@ void Integrator::trace_packet(const Task& t, const int* valid, const double* us,
         tr[i].xw = xwi;
         tr[i].nw = nwi;
         tr[i].ns_w = nwi;
-        hit[i] = -1;
+        lanes[nh++] = i;
     }
+    if (nh == 0) return;
 
     // smooth meshes shade with their interpolated normal, and start shadow rays at the terminator point
     Vec3* start_buf = scratch.start;
     if (smooth) {
-        for (int i = 0; i < 16; ++i) {
-            if (!hit[i]) continue;
-            const int m = rec[i].mesh;
+        for (int j = 0; j < nh; ++j) {
+            const int i = lanes[j], m = rec[i].mesh;
             shading_frame(*meshes_[m], look_.of(m), rec[i], p.mesh_R(m), ParamSet::load_vec(&s_.pivots[3 * m]),
                           p.mesh_t(m), tr[i].xw, tr[i].nw, tr[i].ns_w, start_buf[i]);
         }
     }
     for (int l = 0; l < p.num_lights; ++l) {
         RTCRay16 sr;
-        alignas(64) int svalid[16];
+        alignas(64) int svalid[16] = {};
         bool any = false;
-        for (int i = 0; i < 16; ++i) {
-            svalid[i] = 0;
-            if (!hit[i]) continue;
+        for (int j = 0; j < nh; ++j) {
+            const int i = lanes[j];
             const ShadowRay r =
                 shadow_ray(s_, p, rec[i].mesh, l, tr[i].xw, tr[i].nw, tr[i].ns_w, smooth ? start_buf[i] : tr[i].xw);
             if (r.always_lit) rec[i].visible |= uint64_t{1} << l;
@@ -290,11 +291,15 @@ void Integrator::trace_packet(const Task& t, const int* valid, const double* us,
         RTCIntersectContext sctx;
         rtcInitIntersectContext(&sctx);
         rtcOccluded16(svalid, top.scene(), &sctx, &sr);
-        for (int i = 0; i < 16; ++i)
+        for (int j = 0; j < nh; ++j) {
+            const int i = lanes[j];
             if (svalid[i] && sr.tfar[i] >= 0) rec[i].visible |= (uint64_t{1} << l);
+        }
     }
-    for (int i = 0; i < 16; ++i)
-        if (hit[i]) consume(rec[i], us[i], vs[i], &tr[i]);
+    for (int j = 0; j < nh; ++j) {
+        const int i = lanes[j];
+        consume(rec[i], us[i], vs[i], &tr[i]);
+    }
 }
 
 template <bool kStoreDensity, class Consume, class Miss>

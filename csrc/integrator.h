@@ -37,7 +37,7 @@ struct PacketScratch {
     HitRecord rec[16];
     Traced traced[16];
     Vec3 start[16];  // smooth meshes: where shadow rays start
-    int hit[16];
+    int lanes[16];   // the lanes that hit
 };
 
 class Integrator {
