@@ -21,6 +21,7 @@ constexpr int64_t kTaskSamples = int64_t{1} << 20;
 constexpr int kRecordChunk = 4096;
 constexpr int kTangentsPerPass = 16;  // sample_eval.h: splat_tangent's kMaxK
 constexpr size_t kPrefetchAhead = 8;  // kept hits between a texel prefetch and its use
+constexpr int kAssembleRows = 32;     // image rows a task of the final assembly sums
 
 // Rows of samples per task: kBandRows, fewer where that would exceed kTaskSamples (whole
 // packets: below 16 spp a packet spans kPacket rows).
@@ -139,13 +140,18 @@ void splat_strips(const Settings& s, int images, int stride, const std::vector<i
     std::vector<std::vector<int>> of_image(images);
     for (int k = 0; k < n; ++k) of_image[image_of[k]].push_back(k);
     const size_t row_len = static_cast<size_t>(W) * stride, image_len = row_len * H;
+    // in blocks of rows, so that one image is assembled on every thread too (each pixel's sum
+    // is the same whichever block holds it)
+    const int blocks = (H + kAssembleRows - 1) / kAssembleRows;
     parallel_for(
-        images, s.threads,
-        [&](int img) {
+        images * blocks, s.threads,
+        [&](int task) {
+            const int img = task / blocks, row0 = task % blocks * kAssembleRows;
+            const int row1 = std::min(H, row0 + kAssembleRows);
             const std::vector<int>& ks = of_image[img];
             std::vector<double> acc(row_len), px(stride);
             base(img, nullptr, px.data());
-            for (int row = 0, first = 0; row < H; ++row) {
+            for (int row = row0, first = 0; row < row1; ++row) {
                 while (first < static_cast<int>(ks.size()) && strips[ks[first]].row1 <= row) ++first;  // finished
                 for (size_t i = 0; i < row_len; ++i) acc[i] = px[i % stride];
                 for (int q = first; q < static_cast<int>(ks.size()) && strips[ks[q]].row0 <= row; ++q) {
