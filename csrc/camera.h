@@ -14,8 +14,9 @@ struct Intrinsics {
 };
 
 // Direction (camera frame, unnormalised) of the ray through image point (u, v).
+// Multiplied by 1 / f (a division a ray would bound the cost of ray generation).
 inline Vec3 camera_ray_dir(const Intrinsics& k, double u, double v) {
-    return {(u - k.cx) / k.fx, (v - k.cy) / k.fy, 1.0};
+    return {(u - k.cx) * (1.0 / k.fx), (v - k.cy) * (1.0 / k.fy), 1.0};
 }
 
 struct Projection {

@@ -37,10 +37,11 @@ void make_primary_packet(const SampleContext& c, const double* us, const double*
     // camera_ray_dir and mul written out lane by lane, one field at a time: the loops vectorise
     const Intrinsics& k = c.intr;
     const double(&R)[3][3] = c.Rc.m;
+    const double ifx = 1.0 / k.fx, ify = 1.0 / k.fy;
     double x[16], y[16];
     for (int i = 0; i < 16; ++i) {
-        x[i] = (us[i] - k.cx) / k.fx;
-        y[i] = (vs[i] - k.cy) / k.fy;
+        x[i] = (us[i] - k.cx) * ifx;
+        y[i] = (vs[i] - k.cy) * ify;
     }
     for (int i = 0; i < 16; ++i) {
         dirs[i].x = R[0][0] * x[i] + R[0][1] * y[i] + R[0][2];
