@@ -32,7 +32,23 @@ int band_rows(const Settings& s, int band_px) {
     return static_cast<int>(std::max(step, std::min<int64_t>(kBandRows, fit)));
 }
 
-// Fills a packet of primary rays from the camera centre through (us, vs).
+// The fields of a packet of primary rays that are the same for every packet of
+// a task (Embree writes only tfar and the hit): set once, not per packet.
+void prime_primary_packet(const SampleContext& c, RTCRayHit16& rh) {
+    const float ox = static_cast<float>(c.tc.x), oy = static_cast<float>(c.tc.y), oz = static_cast<float>(c.tc.z);
+    for (int i = 0; i < 16; ++i) {
+        rh.ray.org_x[i] = ox;
+        rh.ray.org_y[i] = oy;
+        rh.ray.org_z[i] = oz;
+        rh.ray.tnear[i] = 0.0f;
+        rh.ray.time[i] = 0.0f;
+        rh.ray.mask[i] = 0xFFFFFFFFu;
+        rh.ray.id[i] = i;
+        rh.ray.flags[i] = 0;
+    }
+}
+
+// The rest of a packet primed by prime_primary_packet: its rays from the camera centre through (us, vs).
 void make_primary_packet(const SampleContext& c, const double* us, const double* vs, RTCRayHit16& rh, Vec3* dirs) {
     // camera_ray_dir and mul written out lane by lane, one field at a time: the loops vectorise
     const Intrinsics& k = c.intr;
@@ -48,20 +64,11 @@ void make_primary_packet(const SampleContext& c, const double* us, const double*
         dirs[i].y = R[1][0] * x[i] + R[1][1] * y[i] + R[1][2];
         dirs[i].z = R[2][0] * x[i] + R[2][1] * y[i] + R[2][2];
     }
-    const float ox = static_cast<float>(c.tc.x), oy = static_cast<float>(c.tc.y), oz = static_cast<float>(c.tc.z);
     for (int i = 0; i < 16; ++i) {
-        rh.ray.org_x[i] = ox;
-        rh.ray.org_y[i] = oy;
-        rh.ray.org_z[i] = oz;
         rh.ray.dir_x[i] = static_cast<float>(dirs[i].x);
         rh.ray.dir_y[i] = static_cast<float>(dirs[i].y);
         rh.ray.dir_z[i] = static_cast<float>(dirs[i].z);
-        rh.ray.tnear[i] = 0.0f;
         rh.ray.tfar[i] = std::numeric_limits<float>::infinity();
-        rh.ray.time[i] = 0.0f;
-        rh.ray.mask[i] = 0xFFFFFFFFu;
-        rh.ray.id[i] = i;
-        rh.ray.flags[i] = 0;
         rh.hit.geomID[i] = RTC_INVALID_GEOMETRY_ID;
         rh.hit.instID[0][i] = RTC_INVALID_GEOMETRY_ID;
     }
@@ -225,7 +232,7 @@ void Integrator::trace_packet(const Task& t, const int* valid, const double* us,
     RTCIntersectContext ctx;
     rtcInitIntersectContext(&ctx);
     ctx.flags = RTC_INTERSECT_CONTEXT_FLAG_COHERENT;
-    RTCRayHit16 rh;
+    RTCRayHit16& rh = scratch.rh;
     Vec3 dirs[16];
     make_primary_packet(c, us, vs, rh, dirs);
     rtcIntersect16(valid, top.scene(), &ctx, &rh);
@@ -312,6 +319,7 @@ void Integrator::trace_packet(const Task& t, const int* valid, const double* us,
 template <bool kStoreDensity, class Consume, class Miss>
 void Integrator::trace_band(const Task& t, Consume&& consume, Miss&& miss) const {
     PacketScratch scratch;
+    prime_primary_packet(context(t.b, t.v), scratch.rh);
     for_each_packet(t.band, [&](const int* valid, const double* us, const double* vs) {
         trace_packet<kStoreDensity>(t, valid, us, vs, scratch, consume, miss);
     });
@@ -594,8 +602,9 @@ int64_t Integrator::rays_only(const Poll& poll) const {
             RTCIntersectContext ctx;
             rtcInitIntersectContext(&ctx);
             ctx.flags = RTC_INTERSECT_CONTEXT_FLAG_COHERENT;
+            RTCRayHit16 rh;
+            prime_primary_packet(c, rh);
             for_each_packet(t.band, [&](const int* valid, const double* us, const double* vs) {
-                RTCRayHit16 rh;
                 Vec3 dirs[16];
                 make_primary_packet(c, us, vs, rh, dirs);
                 for (int i = 0; i < 16; ++i) counts[k] += valid[i] ? 1 : 0;

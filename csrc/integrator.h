@@ -32,8 +32,10 @@ struct AppearanceGrad {
     std::vector<std::vector<double>> target;  // empty where not wanted
 };
 
-// Per-hit state of one packet between the primary and the shadow rays.
+// Per-hit state of one packet between the primary and the shadow rays, and the
+// primary packet itself (its constant fields set once a task).
 struct PacketScratch {
+    RTCRayHit16 rh;
     HitRecord rec[16];
     Traced traced[16];
     Vec3 start[16];  // smooth meshes: where shadow rays start
