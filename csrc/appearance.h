@@ -66,8 +66,9 @@ struct TexelTaps {
 };
 
 // OpenGL's GL_LINEAR (or GL_NEAREST) with GL_REPEAT: texel (i, j) (row i from
-// the top) has its centre at ((j + 1/2) / W, 1 - (i + 1/2) / H).
-inline TexelTaps texel_taps(const MeshLook& look, double u, double v) {
+// the top) has its centre at ((j + 1/2) / W, 1 - (i + 1/2) / H). Always inlined: called once
+// a textured hit, where GCC had made it a call (its struct returned through memory).
+__attribute__((always_inline)) inline TexelTaps texel_taps(const MeshLook& look, double u, double v) {
     TexelTaps t;
     const int W = look.tex_w, H = look.tex_h;
     auto wrap = [](double x, int n) {
