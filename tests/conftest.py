@@ -50,6 +50,22 @@ def smooth_weight(h, w, seed=0):
 
 
 @pytest.fixture
+def kernel_constant(monkeypatch):
+    """set(name, value): a torchigd._op constant (GRAZING_COS, LIGHT_RMIN_REL, SAMPLE_CACHE_MB, ...)
+    for the renders that follow. Patched where it is read (torchigd.rendering re-exports copies),
+    and the Settings kept per call config are dropped, before and after, since they hold it."""
+    from torchigd import _op
+
+    def set_(name, value):
+        assert hasattr(_op, name), name
+        monkeypatch.setattr(_op, name, value)
+        _op._kept_settings.cache_clear()
+
+    yield set_
+    _op._kept_settings.cache_clear()
+
+
+@pytest.fixture
 def ctrl_c():
     """Ctrl-C delivered as KeyboardInterrupt during the test, even when pytest was started in the
     background of a non-interactive shell (which starts it with SIGINT ignored, so that

@@ -103,14 +103,14 @@ def test_degenerate_triangles():
     assert img.abs().max() == 0
 
 
-def test_grazing_clamp_bias_is_small(sphere, monkeypatch):
+def test_grazing_clamp_bias_is_small(sphere, kernel_constant):
     """The area Jacobian's cosine is clamped at GRAZING_COS; lowering the clamp
     100-fold changes a loss gradient by well under 1%."""
     cam, lights = sphere_view(48)
     w = smooth_weight(48, 48, seed=3)
     grads = {}
     for clamp in (render_mod.GRAZING_COS, render_mod.GRAZING_COS / 100):
-        monkeypatch.setattr(render_mod, "GRAZING_COS", clamp)
+        kernel_constant("GRAZING_COS", clamp)
         t = torch.zeros(3, dtype=F64, requires_grad=True)
         (torchigd.render(sphere, cam, {"translation": t}, lights=lights, spp=64) * w).sum().backward()
         grads[clamp] = t.grad.clone()
@@ -119,7 +119,7 @@ def test_grazing_clamp_bias_is_small(sphere, monkeypatch):
     assert ((a - b).norm() / b.norm()).item() < 0.01
 
 
-def test_light_clamp_bias_is_small(monkeypatch):
+def test_light_clamp_bias_is_small(kernel_constant):
     """Light 1% of the scene size above a plane: the distance clamp (1e-4 of
     the size) is not reached, and tightening it changes nothing."""
     plane = torchigd.Mesh(PLANE_V, PLANE_F)
@@ -127,6 +127,6 @@ def test_light_clamp_bias_is_small(monkeypatch):
     light = torchigd.PointLight((0.0, 0.0, 0.03), 1.0)
     imgs = []
     for rel in (render_mod.LIGHT_RMIN_REL, render_mod.LIGHT_RMIN_REL / 100):
-        monkeypatch.setattr(render_mod, "LIGHT_RMIN_REL", rel)
+        kernel_constant("LIGHT_RMIN_REL", rel)
         imgs.append(torchigd.render(plane, cam, {}, lights=[light], spp=16))
     torch.testing.assert_close(imgs[0], imgs[1], rtol=1e-6, atol=0)

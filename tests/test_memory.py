@@ -4,6 +4,8 @@ import subprocess
 import sys
 import textwrap
 
+import numpy as np
+import pytest
 import torch
 
 import torchigd
@@ -41,17 +43,36 @@ def test_batch_shares_the_cache_budget():
     assert batch - single < 40, (single, batch)
 
 
-def test_cached_and_retraced_backward_agree_bit_for_bit(sphere, monkeypatch):
+def _textured_smooth_sphere():
+    # uv from the vertex directions (per corner, so that no face spans the seam); a 16x16 random texture
+    import trimesh
+
+    s = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
+    v = np.asarray(s.vertices)
+    uv = np.stack([np.arctan2(v[:, 0], v[:, 2]) / (2 * np.pi) + 0.5, np.arcsin(np.clip(v[:, 1], -1, 1)) / np.pi + 0.5], 1)
+    corner = uv[s.faces]
+    wrap = corner[..., 0].max(1) - corner[..., 0].min(1) > 0.5
+    corner[wrap] = np.where(corner[wrap][..., :1] < 0.5, corner[wrap] + [1, 0], corner[wrap])
+    tex = np.random.default_rng(0).uniform(0.2, 1.0, (16, 16, 3))
+    return torchigd.Mesh(s.vertices, s.faces, uv=corner, texture=tex, smooth=True)
+
+
+@pytest.mark.parametrize("textured", [False, True])
+def test_cached_and_retraced_backward_agree_bit_for_bit(sphere, kernel_constant, textured):
+    # textured + smooth: the kept hits' uv, texel taps and shading normals are recomputed by the
+    # backward, and must come out the same whether a band was kept or traced again
+    mesh = _textured_smooth_sphere() if textured else sphere
     cam = torchigd.Camera.look_at(eye=(0, 0, 4), target=(0, 0, 0), fov=40, width=40, height=40)
     lights = [torchigd.PointLight((2, 3, 4), 30.0)]
     grads = []
     for budget_mb in (0, 0.05, 1024):  # nothing kept, some bands kept, all kept
-        monkeypatch.setattr(rendering, "SAMPLE_CACHE_MB", budget_mb)
+        kernel_constant("SAMPLE_CACHE_MB", budget_mb)
         t = torch.zeros(3, dtype=torch.float64, requires_grad=True)
-        img = torchigd.render(sphere, cam, {"translation": t}, lights=lights, spp=8)
+        w = torch.zeros(3, dtype=torch.float64, requires_grad=True)
+        img = torchigd.render(mesh, cam, {"translation": t, "rotation": w}, lights=lights, spp=8)
         (img * img).sum().backward()
-        grads.append(t.grad.clone())
-    assert torch.equal(grads[0], grads[1]) and torch.equal(grads[0], grads[2])
+        grads.append(torch.cat([t.grad, w.grad]))
+    assert torch.equal(grads[0], grads[1]) and torch.equal(grads[0], grads[2]), grads
 
 
 EDGE_SCRIPT = textwrap.dedent("""

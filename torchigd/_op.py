@@ -348,7 +348,7 @@ def _forward_impl(call: _Call, keep: bool):
                            for b in range(call.batch)])
         ids, cache = None, None
     else:
-        budget = SAMPLE_CACHE_MB * 2**20 if keep else 0  # the kernel keeps no more than its hits fill
+        budget = int(SAMPLE_CACHE_MB * 2**20) if keep else 0  # the kernel keeps no more than its hits fill
         img, ids, cache = _tracer().render_image(call.bvhs(), call.settings(False), call.arrays(), call.looks(),
                                                  budget, float32)
         img = torch.from_numpy(img)
