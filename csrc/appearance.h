@@ -12,6 +12,13 @@
 
 namespace tigd {
 
+// Up to four texels and their weights: the texture's value at a uv is sum_k w_k T[index_k].
+struct TexelTaps {
+    int count = 0;
+    uint32_t index[4];
+    double w[4];
+};
+
 // Arrays owned by the Python Mesh (or params), valid for the duration of a call.
 struct MeshLook {
     const float* corner_uv = nullptr;      // F*3*2: uv of each face corner (OpenGL convention, v up)
@@ -27,16 +34,15 @@ struct MeshLook {
     bool textured() const { return (texture != nullptr || texture32 != nullptr) && corner_uv != nullptr; }
     // out[ch] = sum_k w_k T[index_k][ch]: the texture's value at taps t (whichever precision it has:
     // one branch a lookup, not one a texel channel)
-    template <class Taps>
-    void texel_sum(const Taps& t, double out[3]) const {
+    void texel_sum(const TexelTaps& t, double out[3]) const {
         if (texture) {
             add_taps(t, texture, out);
         } else {
             add_taps(t, texture32, out);
         }
     }
-    template <class Taps, class T>
-    static void add_taps(const Taps& t, const T* tex, double out[3]) {
+    template <class T>
+    static void add_taps(const TexelTaps& t, const T* tex, double out[3]) {
         for (int ch = 0; ch < 3; ++ch) out[ch] = 0;
         for (int k = 0; k < t.count; ++k) {
             const T* px = tex + 3 * static_cast<size_t>(t.index[k]);
@@ -56,13 +62,6 @@ struct Appearance {
             if (l.textured()) return true;
         return false;
     }
-};
-
-// Up to four texels and their weights: the texture's value at a uv is sum_k w_k T[index_k].
-struct TexelTaps {
-    int count = 0;
-    uint32_t index[4];
-    double w[4];
 };
 
 // OpenGL's GL_LINEAR (or GL_NEAREST) with GL_REPEAT: texel (i, j) (row i from

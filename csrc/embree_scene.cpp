@@ -63,8 +63,7 @@ MeshBVH::MeshBVH(const double* vertices, int64_t num_vertices, const int64_t* fa
     for (int64_t i = 0; i < 3 * num_faces; ++i) faces_[i] = static_cast<uint32_t>(faces[i]);
     unit_normals_.assign(3 * num_faces, 0.0);
     for (int64_t f = 0; f < num_faces; ++f) {
-        Vec3 x, n;
-        surface(static_cast<uint32_t>(f), 0, 0, x, n);
+        const Vec3 n = face_cross(static_cast<uint32_t>(f));
         const double len = length(n);
         if (!(len > 0) || !std::isfinite(len)) continue;
         const Vec3 u = (1.0 / len) * n;  // the arithmetic make_hit_record had
@@ -96,12 +95,6 @@ MeshBVH::MeshBVH(const double* vertices, int64_t num_vertices, const int64_t* fa
 MeshBVH::~MeshBVH() {
     if (scene_) rtcReleaseScene(scene_);
     --g_live_bvhs;
-}
-
-void MeshBVH::surface(uint32_t f, double b1, double b2, Vec3& point, Vec3& normal) const {
-    const Vec3 a = vertex(faces_[3 * f]), b = vertex(faces_[3 * f + 1]), c = vertex(faces_[3 * f + 2]);
-    point = (1.0 - b1 - b2) * a + b1 * b + b2 * c;
-    normal = cross(b - a, c - a);
 }
 
 const MeshEdges& MeshBVH::edges() const {

@@ -45,16 +45,23 @@ class MeshBVH {
 
     RTCScene scene() const { return scene_; }
     int64_t num_faces() const { return static_cast<int64_t>(faces_.size() / 3); }
-    // Rest-frame point at barycentrics (b1, b2) of face f, and the face's
-    // unnormalised normal (zero for a degenerate face).
-    void surface(uint32_t f, double b1, double b2, Vec3& point, Vec3& normal) const;
+    // Both of point() and face_cross() below (zero normal for a degenerate face).
+    void surface(uint32_t f, double b1, double b2, Vec3& x, Vec3& normal) const {
+        x = point(f, b1, b2);
+        normal = face_cross(f);
+    }
     Vec3 vertex(uint32_t i) const { return {vertices_[3 * i], vertices_[3 * i + 1], vertices_[3 * i + 2]}; }
-    // The rest-frame point at barycentrics (b1, b2) of face f (as surface()).
+    // The rest-frame point at barycentrics (b1, b2) of face f, and the face's unnormalised normal.
     Vec3 point(uint32_t f, double b1, double b2) const {
         const uint32_t* fv = face(f);
         return (1.0 - b1 - b2) * vertex(fv[0]) + b1 * vertex(fv[1]) + b2 * vertex(fv[2]);
     }
-    // Face f's unit normal (surface()'s, normalised; kept: every camera hit needs it), or
+    Vec3 face_cross(uint32_t f) const {
+        const uint32_t* fv = face(f);
+        const Vec3 a = vertex(fv[0]);
+        return cross(vertex(fv[1]) - a, vertex(fv[2]) - a);
+    }
+    // Face f's unit normal (face_cross(f) normalised; kept: every camera hit needs it), or
     // zero for a degenerate face.
     Vec3 unit_normal(uint32_t f) const {
         return {unit_normals_[3 * f], unit_normals_[3 * f + 1], unit_normals_[3 * f + 2]};

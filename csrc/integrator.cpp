@@ -50,20 +50,7 @@ void prime_primary_packet(const SampleContext& c, RTCRayHit16& rh) {
 
 // The rest of a packet primed by prime_primary_packet: its rays from the camera centre through (us, vs).
 void make_primary_packet(const SampleContext& c, const double* us, const double* vs, RTCRayHit16& rh, Vec3* dirs) {
-    // camera_ray_dir and mul written out lane by lane, one field at a time: the loops vectorise
-    const Intrinsics& k = c.intr;
-    const double(&R)[3][3] = c.Rc.m;
-    const double ifx = 1.0 / k.fx, ify = 1.0 / k.fy;
-    double x[16], y[16];
-    for (int i = 0; i < 16; ++i) {
-        x[i] = (us[i] - k.cx) * ifx;
-        y[i] = (vs[i] - k.cy) * ify;
-    }
-    for (int i = 0; i < 16; ++i) {
-        dirs[i].x = R[0][0] * x[i] + R[0][1] * y[i] + R[0][2];
-        dirs[i].y = R[1][0] * x[i] + R[1][1] * y[i] + R[1][2];
-        dirs[i].z = R[2][0] * x[i] + R[2][1] * y[i] + R[2][2];
-    }
+    for (int i = 0; i < 16; ++i) dirs[i] = mul(c.Rc, camera_ray_dir(c.intr, us[i], vs[i]));
     for (int i = 0; i < 16; ++i) {
         rh.ray.dir_x[i] = static_cast<float>(dirs[i].x);
         rh.ray.dir_y[i] = static_cast<float>(dirs[i].y);
