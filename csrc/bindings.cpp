@@ -253,6 +253,12 @@ void check_meshes(const MeshList& meshes, const std::vector<ParamSet>& p) {
     if (static_cast<size_t>(p[0].num_meshes) != meshes.size()) throw std::invalid_argument("params: mesh count mismatch");
 }
 
+// The pivots of a call that places meshes without Settings (intersect, first_hit_except): 3 a mesh.
+std::vector<double> pivots_of(DArray pivots, int num_meshes) {
+    const double* at = data_of(pivots, 3 * num_meshes, "pivots");
+    return std::vector<double>(at, at + 3 * num_meshes);
+}
+
 void check_settings(const Settings& s, const std::vector<ParamSet>& p) {
     if (s.pivots.size() != 3 * static_cast<size_t>(p[0].num_meshes)) throw std::invalid_argument("settings: one pivot per mesh");
     if (s.light_kind.size() != static_cast<size_t>(p[0].num_lights)) throw std::invalid_argument("settings: one kind per light");
@@ -528,8 +534,7 @@ PYBIND11_MODULE(_tracer, m) {
         const py::ssize_t n = origins.size() / 3;
         const double* o = data_of(origins, 3 * n, "origins");
         const double* d = data_of(directions, 3 * n, "directions");
-        const std::vector<double> piv(data_of(pivots, 3 * p[0].num_meshes, "pivots"),
-                                      pivots.data() + 3 * p[0].num_meshes);
+        const std::vector<double> piv = pivots_of(pivots, p[0].num_meshes);
         RayHits hits = run_released([&](const Poll& poll) {
             TopLevel top(meshes, p[0], piv);
             return intersect_rays(top, o, d, n, threads, poll);
@@ -550,8 +555,7 @@ PYBIND11_MODULE(_tracer, m) {
         check_meshes(meshes, p);
         const double* o = data_of(origin, 3, "origin");
         const double* d = data_of(direction, 3, "direction");
-        const std::vector<double> piv(data_of(pivots, 3 * p[0].num_meshes, "pivots"),
-                                      pivots.data() + 3 * p[0].num_meshes);
+        const std::vector<double> piv = pivots_of(pivots, p[0].num_meshes);
         if (skip.ndim() != 2 || skip.shape(1) != 2 || skip.shape(0) > 2)
             throw std::invalid_argument("skip: expected (k, 2) rows of (mesh, face), k <= 2");
         SkipFaces faces;
