@@ -135,6 +135,20 @@ def test_levenberg_marquardt_recovers_an_ill_conditioned_camera_pose():
     assert all(h["accepted"] for h in opt.history[:5])
 
 
+def test_levenberg_marquardt_stays_finite_once_no_step_improves():
+    # at an exact minimum no step can lower the objective: every try is rejected, step after step
+    # (as at a render's noise floor, found in a 20-step Spot fit that then raised on NaN params);
+    # the damping must stay finite and the params where they are
+    c = torch.tensor([0.3, -0.2, 0.1])
+    x = c.clone()
+    opt = LevenbergMarquardt([x], max_tries=10)
+    for _ in range(12):
+        opt.step(lambda x: 2.0 * (x - c))
+    assert not any(h["accepted"] for h in opt.history)
+    assert math.isfinite(opt.lam) and math.isfinite(opt.nu), (opt.lam, opt.nu)
+    assert torch.equal(x, c)
+
+
 def test_robust_losses_resist_outliers_and_bad_options_are_named():
     mesh = _polytope()
     cam = torchigd.Camera.look_at((0.5, 0.8, 5.0), (0, 0, 0), fov=30, width=48, height=48)

@@ -24,6 +24,9 @@ def jacobian(fn, params):
 
 
 ROBUST = ("l2", "huber", "geman_mcclure")
+# The damping's ceiling (relative to the diagonal of J^T J): a step damped more is below float64's
+# resolution of the params.
+MAX_DAMPING = 1e16
 
 
 def _robust_weights(r: torch.Tensor, kind: str, scale: float) -> torch.Tensor:
@@ -144,6 +147,17 @@ class LevenbergMarquardt(torch.optim.Optimizer):
             out.append(x)
         return out
 
+    def _damp_more(self) -> bool:
+        """Nielsen's increase after a rejected try, bounded: False once the damping is at
+        MAX_DAMPING, where a step is below float64's resolution of the params (more tries would
+        only render again; unbounded, the damping overflowed to inf after ~45 rejected tries and
+        the next step was NaN)."""
+        if self.lam >= MAX_DAMPING:
+            return False
+        self.lam = min(self.lam * self.nu, MAX_DAMPING)
+        self.nu = min(self.nu * 2, MAX_DAMPING)
+        return True
+
     def _residual(self, fn, values):
         r = fn(*values)
         if not isinstance(r, torch.Tensor):
@@ -187,8 +201,8 @@ class LevenbergMarquardt(torch.optim.Optimizer):
             try:
                 v = -torch.linalg.solve(M, g)
             except RuntimeError:  # singular even with damping: damp more
-                self.lam *= self.nu
-                self.nu *= 2
+                if not self._damp_more():
+                    break
                 continue
             delta = v
             predicted = -(delta @ g) - 0.5 * (delta @ (A @ delta))
@@ -202,8 +216,8 @@ class LevenbergMarquardt(torch.optim.Optimizer):
                 self.nu = 2.0
                 accepted, F = True, F_new
                 break
-            self.lam *= self.nu
-            self.nu *= 2
+            if not self._damp_more():
+                break
         # A finer level once this one has had its steps. (The model's predicted gain cannot tell
         # convergence: the Jacobian and the residual share their samples, so their noise correlates.)
         self._at_level += 1
