@@ -178,8 +178,20 @@ def test_a_half_gradient_that_would_overflow_raises():
     mesh, cam, lights = _scene(8)
     t = torch.zeros(3, dtype=torch.float16, requires_grad=True)
     img = torchigd.render(mesh, cam, {"translation": t}, lights=lights, spp=1)
-    with pytest.raises(ValueError, match="float16"):
+    with pytest.raises(ValueError, match=r"params\['translation'\].*float16"):
         (img.float() * 3e4).sum().backward()  # grad_output fits float16, the pose gradient does not
+
+
+def test_a_param_changed_in_place_before_the_backward_raises():
+    # the backward reuses the forward's arrays, which view the params: torch's check of the saved
+    # tensors must still see an in-place change (a float64 (1, 3) translation is saved as a view of it)
+    mesh, cam, lights = _scene(8)
+    t = torch.zeros(1, 3, dtype=F64, requires_grad=True)
+    img = torchigd.render(mesh, cam, {"translation": t}, lights=lights, spp=1)
+    with torch.no_grad():
+        t += 0.1
+    with pytest.raises(RuntimeError, match="modified by an inplace operation"):
+        img.sum().backward()
 
 
 # ---- 5. explain and render decide the same way ---------------------------------------------------------------

@@ -242,6 +242,13 @@ class _Call:
     def batch(self) -> int:
         return self.values["R"].shape[0]
 
+    def with_needs(self, needs) -> "_Call":
+        """The same call for a backward that wants the gradients of `needs` (the forward's, reused)."""
+        one = object.__new__(_Call)
+        one.__dict__.update(self.__dict__)
+        one.needs = needs
+        return one
+
     def element(self, b: int) -> "_Call":
         """The same call for batch element b alone (shade() evaluates one pose at a time)."""
         one = object.__new__(_Call)
@@ -365,10 +372,19 @@ def _forward_impl(call: _Call, keep: bool):
     return out, ids, torch.scalar_tensor(token, dtype=torch.int64)
 
 
-def _eager_forward(config: Config, seed: int, keep: bool, inputs):
-    """The forward kernel on the flat inputs (TENSORS, then textures and vertex colours per mesh)."""
+def _eager_call(config: Config, seed: int, inputs) -> _Call:
+    """The kernel call on the flat inputs (TENSORS, then textures and vertex colours per mesh)."""
     n, M = len(TENSORS), len(config.mesh_ids)
-    return _forward_impl(_Call(config, seed, inputs[:n], inputs[n:n + M], inputs[n + M:]), keep)
+    return _Call(config, seed, inputs[:n], inputs[n:n + M], inputs[n + M:])
+
+
+def _eager_forward(config: Config, seed: int, keep: bool, inputs):
+    return _forward_impl(_eager_call(config, seed, inputs), keep)
+
+
+# Estimator.forward hands its _Call to setup_context (which autograd runs right after it, on the
+# same thread), so that the backward reuses its checked arrays instead of converting them again.
+_handed = threading.local()
 
 
 def _as_f64_numpy(t: Tensor) -> np.ndarray:
@@ -396,14 +412,12 @@ def _backward_impl(call: _Call, grad: Tensor, token: int, release: bool = True):
         if release:
             _release(token)
     limit = torch.finfo(out_dtype(call.config)).max
-    out = []
-    for i, k in enumerate(TENSORS):
-        v = grads[k]
-        wanted = call.needs is None or call.needs[i]
-        if wanted and v.size and not (np.isfinite(v).all() and np.abs(v).max() <= limit):
-            raise ValueError(f"{SOURCE[k]}: its gradient (largest |value| {float(np.abs(v).max()):.3g}) overflows "
-                             f"{call.config.out_dtype}; use float64 params or a smaller loss scale")
-        out.append(torch.from_numpy(v))
+    wanted = [k for i, k in enumerate(TENSORS) if (call.needs is None or call.needs[i]) and grads[k].size]
+    if wanted and not np.abs(np.concatenate([grads[k].reshape(-1) for k in wanted])).max() <= limit:  # NaN fails
+        k = next(k for k in wanted if not np.abs(grads[k]).max() <= limit)
+        raise ValueError(f"{SOURCE[k]}: its gradient (largest |value| {float(np.abs(grads[k]).max()):.3g}) overflows "
+                         f"{call.config.out_dtype}; use float64 params or a smaller loss scale")
+    out = [torch.from_numpy(grads[k]) for k in TENSORS]
     for kind, arrays in enumerate((call.textures, call.vcolors)):
         for m, mesh in enumerate(call.meshes):
             a = agrads[m][kind]
@@ -610,8 +624,12 @@ class Estimator(torch.autograd.Function):
 
     @staticmethod
     def forward(config, seed, keep, *inputs):
+        _handed.call = None
         if not torch.compiler.is_compiling():  # eager: the kernel itself (the custom op is for tracing)
-            return _eager_forward(config, seed, keep, inputs)
+            call = _eager_call(config, seed, inputs)
+            out = _forward_impl(call, keep)
+            _handed.call = call
+            return out
         n, M = len(TENSORS), len(config.mesh_ids)
         enc = _encode(config)
         with torch.no_grad():
@@ -621,6 +639,7 @@ class Estimator(torch.autograd.Function):
     def setup_context(ctx, inputs, output):
         config, seed, keep, *tensors = inputs
         ctx.config, ctx.seed = config, seed
+        ctx.call, _handed.call = getattr(_handed, "call", None), None
         ctx.save_for_backward(output[2], *tensors)
         ctx.save_for_forward(output[2], *tensors)
         ctx.mark_non_differentiable(output[1], output[2])
@@ -638,7 +657,9 @@ class Estimator(torch.autograd.Function):
                 grads = _backward_op(grad_image.contiguous(), token, tensors[:n], tensors[n:n + M], tensors[n + M:],
                                      ctx.seed, *_encode(config), needs)
         else:  # eager: the kernel itself, as in forward
-            call = _Call(config, ctx.seed, tensors[:n], tensors[n:n + M], tensors[n + M:], needs=needs, check=False)
+            # the saved tensors are the forward's (their access above checked they were not modified since)
+            call = ctx.call.with_needs(needs) if ctx.call is not None else \
+                _Call(config, ctx.seed, tensors[:n], tensors[n:n + M], tensors[n + M:], needs=needs, check=False)
             grads = _backward_impl(call, grad_image, int(token))
         grads = [g.to(t.dtype) if need else None for g, t, need in zip(grads, tensors, needs)]
         return (None, None, None, *_guard(grads, tensors))

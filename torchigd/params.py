@@ -153,8 +153,8 @@ def _items(key: str, value, count: int, width: int, what: str, shared: bool = Fa
         ([(count,)] + ([()] if count == 1 else []) if greys else [])
     if shape == (count, width):
         return None, value
-    if shape == (width,) and (count == 1 or shared):
-        return None, value.reshape(1, width).expand(count, width)
+    if shape == (width,) and (count == 1 or shared):  # (no expand of one row: each view is an autograd node)
+        return None, value.reshape(1, width) if count == 1 else value.reshape(1, width).expand(count, width)
     if greys and shape == (count,):
         return None, value.reshape(count, 1).expand(count, width)
     if greys and count == 1 and shape == ():
@@ -391,7 +391,9 @@ def resolve(params, meshes, lights, cameras, background=0.0) -> Resolved:
             raise ValueError(f"params[{k!r}]: batch size {b} differs from the batch size {B} of params[{other!r}]")
 
     def batched(x, tail):  # (B, *tail) from (*tail) or (B, *tail)
-        return x if x.dim() == len(tail) + 1 else x.unsqueeze(0).expand((B,) + tuple(tail))
+        if x.dim() == len(tail) + 1:
+            return x
+        return x.unsqueeze(0) if B == 1 else x.unsqueeze(0).expand((B,) + tuple(tail))
 
     k = _scene_constants(meshes, lights, cameras)
 

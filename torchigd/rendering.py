@@ -102,9 +102,9 @@ def _split(img, ids, config: Config, batched: bool, views: bool, device):
 
     Views, squeezes and one split only: their backward passes reshape or concatenate the
     gradient, where indexing (img[0], img[..., c]) would fill a zero image per output and copy."""
-    for dim, kept in ((1, views), (0, batched)):
-        if not kept:
-            img, ids = img.squeeze(dim), (ids.squeeze(dim) if ids.numel() else ids)
+    dims = tuple(d for d, kept in ((0, batched), (1, views)) if not kept)
+    if dims:  # one squeeze (one autograd node)
+        img, ids = img.squeeze(dims), (ids.squeeze(dims) if ids.numel() else ids)
     names = [o for o in config.outputs if o in _op.CHANNELS]
     sizes = [_op.CHANNELS[o] for o in names]
     parts = img.split(sizes, dim=-1) if len(sizes) > 1 else (img,)
