@@ -182,6 +182,16 @@ def test_a_half_gradient_that_would_overflow_raises():
         (img.float() * 3e4).sum().backward()  # grad_output fits float16, the pose gradient does not
 
 
+def test_bfloat16_params_render_and_differentiate():
+    # numpy has no bfloat16: the checks on the returned image must not hand it one (a fuzz finding)
+    mesh, cam, lights = _scene(8)
+    t = torch.zeros(3, dtype=torch.bfloat16, requires_grad=True)
+    img = torchigd.render(mesh, cam, {"translation": t}, lights=lights, spp=1)
+    assert img.dtype == torch.bfloat16
+    img.float().sum().backward()
+    assert t.grad.dtype == torch.bfloat16 and bool(torch.isfinite(t.grad).all()) and bool(t.grad.abs().sum() > 0)
+
+
 def test_a_param_changed_in_place_before_the_backward_raises():
     # the backward reuses the forward's arrays, which view the params: torch's check of the saved
     # tensors must still see an in-place change (a float64 (1, 3) translation is saved as a view of it)

@@ -169,7 +169,8 @@ def render(meshes, cam, params=None, *, lights=(), spp=16, seed=0, filter="gauss
 
 def _warn_if_nothing_visible(img, r, config):
     # numpy on the image (see _op._forward_impl): no image-sized torch op, no OpenMP workers left spinning
-    flat = img.detach().numpy()
+    flat = img.detach()
+    flat = (flat.float() if flat.dtype == torch.bfloat16 else flat).numpy()  # numpy has no bfloat16
     if "rgb" in config.outputs:
         bg = r.tensors[8].detach().cpu().numpy().astype(flat.dtype).reshape(-1, 1, 1, 1, 3)
         same = bool((flat[..., :3] == bg).all())
