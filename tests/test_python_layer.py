@@ -190,6 +190,10 @@ def test_bfloat16_params_render_and_differentiate():
     assert img.dtype == torch.bfloat16
     img.float().sum().backward()
     assert t.grad.dtype == torch.bfloat16 and bool(torch.isfinite(t.grad).all()) and bool(t.grad.abs().sum() > 0)
+    torchigd.rendering._warned.discard("nothing")
+    away = torchigd.Camera.look_at((0, 0, 4), (0, 0, 8), fov=40, width=8, height=8)
+    with pytest.warns(UserWarning, match="no mesh is visible"):  # 0.1 is not a bfloat16: compared as one
+        torchigd.render(mesh, away, {"translation": t}, lights=lights, spp=1, background=0.1)
 
 
 def test_a_param_changed_in_place_before_the_backward_raises():

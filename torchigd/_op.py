@@ -242,20 +242,20 @@ class _Call:
     def batch(self) -> int:
         return self.values["R"].shape[0]
 
+    def _replaced(self, **fields) -> "_Call":
+        """A copy of this call with some fields replaced (nothing converted or checked again)."""
+        one = object.__new__(_Call)
+        one.__dict__.update(self.__dict__, **fields)
+        return one
+
     def with_needs(self, needs) -> "_Call":
         """The same call for a backward that wants the gradients of `needs` (the forward's, reused)."""
-        one = object.__new__(_Call)
-        one.__dict__.update(self.__dict__)
-        one.needs = needs
-        return one
+        return self._replaced(needs=needs)
 
     def element(self, b: int) -> "_Call":
         """The same call for batch element b alone (shade() evaluates one pose at a time)."""
-        one = object.__new__(_Call)
-        one.__dict__.update(self.__dict__)
-        one.values = {k: v[b:b + 1] for k, v in self.values.items()}
-        one._arrays = {k: v.numpy() for k, v in one.values.items()}
-        return one
+        values = {k: v[b:b + 1] for k, v in self.values.items()}
+        return self._replaced(values=values, _arrays={k: v.numpy() for k, v in values.items()})
 
     def arrays(self) -> dict:
         return self._arrays

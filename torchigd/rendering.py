@@ -167,12 +167,16 @@ def render(meshes, cam, params=None, *, lights=(), spp=16, seed=0, filter="gauss
     return out if outputs is not None else out["rgb"]
 
 
+def _numpy(x):
+    x = x.detach()
+    return (x.float() if x.dtype == torch.bfloat16 else x).numpy()  # numpy has no bfloat16 (float32 holds it exactly)
+
+
 def _warn_if_nothing_visible(img, r, config):
     # numpy on the image (see _op._forward_impl): no image-sized torch op, no OpenMP workers left spinning
-    flat = img.detach()
-    flat = (flat.float() if flat.dtype == torch.bfloat16 else flat).numpy()  # numpy has no bfloat16
-    if "rgb" in config.outputs:
-        bg = r.tensors[8].detach().cpu().numpy().astype(flat.dtype).reshape(-1, 1, 1, 1, 3)
+    flat = _numpy(img)
+    if "rgb" in config.outputs:  # the background rounded to the image's dtype, as its misses are
+        bg = _numpy(r.tensors[8].detach().cpu().to(img.dtype)).reshape(-1, 1, 1, 1, 3)
         same = bool((flat[..., :3] == bg).all())
     else:
         same = not flat.any()
