@@ -154,10 +154,10 @@ def best_time(fn, repeat=5, warmup=1):
     return interleaved_times({"f": fn}, repeat, warmup)["f"]
 
 
-def interleaved_times(fns: dict, repeat=15, warmup=1) -> dict:
-    """Minimum wall time of each function, the runs interleaved (a, b, a, b, ...)
-    so that load on this noisy machine hits all of them alike. The minimum is
-    the least disturbed run; ratios of minima are the figures reported."""
+def interleaved_runs(fns: dict, repeat=15, warmup=1) -> dict:
+    """Per function, its wall times (seconds) in `repeat` rounds, each round running every
+    function once in turn (a, b, a, b, ...), so that load on this noisy machine hits all
+    of them alike; round i's times of two functions are a pair."""
     for _ in range(warmup):
         for f in fns.values():
             f()
@@ -167,7 +167,13 @@ def interleaved_times(fns: dict, repeat=15, warmup=1) -> dict:
             t0 = time.perf_counter()
             f()
             times[k].append(time.perf_counter() - t0)
-    return {k: min(v) for k, v in times.items()}
+    return {k: np.array(v) for k, v in times.items()}
+
+
+def interleaved_times(fns: dict, repeat=15, warmup=1) -> dict:
+    """Minimum wall time of each function over interleaved_runs. The minimum is the
+    least disturbed run; ratios of minima are the figures reported."""
+    return {k: float(v.min()) for k, v in interleaved_runs(fns, repeat, warmup).items()}
 
 
 def markdown_table(header, rows) -> str:
@@ -183,4 +189,4 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-__all__ = ["SPOT", "framed_scene", "spot_mesh", "spot_scene", "fandisk_mesh", "fandisk_scene", "fd_steps", "fd_translation_gradient", "bare_embree", "our_rays_only", "scaled_bunny_scene", "bunny_scene", "best_time", "interleaved_times", "markdown_table", "peak_rss_mb", "np"]
+__all__ = ["SPOT", "framed_scene", "spot_mesh", "spot_scene", "fandisk_mesh", "fandisk_scene", "fd_steps", "fd_translation_gradient", "bare_embree", "our_rays_only", "scaled_bunny_scene", "bunny_scene", "best_time", "interleaved_runs", "interleaved_times", "markdown_table", "peak_rss_mb", "np"]

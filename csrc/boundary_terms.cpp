@@ -41,6 +41,10 @@ constexpr double kShadowOversampling = 4.0;
 // its share. Every edge keeps a positive density (samples are weighted by it),
 // so the estimate stays unbiased; only its noise moves between edges.
 constexpr double kShadowPilotFloor = 0.25;
+// Likewise a silhouette edge near which no camera sample hit a surface deeper
+// than the edge (times 1 + kGuideMargin: the edge's own surface recedes beside it)
+// gets Settings::primary_guide_floor of its share of the primary samples (depth_guide.h).
+constexpr double kGuideMargin = 0.02;
 constexpr int64_t kBatch = int64_t{1} << 16;  // samples traced, used and dropped at a time: memory stays bounded
 // Samples claimed by a thread at a time: small, so that a few hundred (the pilots, or a small
 // image's samples) still spread evenly over the threads; results come back in sample order.
@@ -58,6 +62,7 @@ struct Candidate {
     double ua[2] = {0, 0}, ub[2] = {0, 0};
     double s0 = 0, s1 = 1;     // image-linear parameter range within the filter's reach
     double weight = 0;         // primary and intersections: image length; shadow: angle subtended at the light
+    double share = 1;          // primary: the factor its guide put on its weight
 };
 
 Vec3 pivot_of(const Settings& s, int m) { return ParamSet::load_vec(&s.pivots[3 * m]); }
@@ -377,6 +382,20 @@ IntersectionGeometry intersection_geometry(const IntersectionSample& q, const Sa
     return g;
 }
 
+// Whether a camera sample near the framed candidate's image segment hit deeper than
+// the edge there: steps of at most a pixel, the depth interpolated perspective-correctly.
+bool seen_behind(const DepthGuide& guide, const Candidate& c) {
+    const double du = c.ub[0] - c.ua[0], dv = c.ub[1] - c.ua[1];
+    const double px = (c.s1 - c.s0) * std::hypot(du, dv);
+    const int steps = static_cast<int>(std::min(std::ceil(px), 1e6)) + 1;
+    for (int i = 0; i <= steps; ++i) {
+        const double sp = c.s0 + (c.s1 - c.s0) * i / steps;
+        const double z = 1.0 / ((1 - sp) / c.za + sp / c.zb);
+        if (guide.deeper_near(c.ua[0] + sp * du, c.ua[1] + sp * dv, z * (1 + kGuideMargin))) return true;
+    }
+    return false;
+}
+
 // Whether a sample's value differs from the background in any channel (else it contributes nothing).
 bool differs_from_background(const SampleEval& e, const SampleContext& c) {
     for (int ch = 0; ch < c.s.channels.count; ++ch)
@@ -385,8 +404,9 @@ bool differs_from_background(const SampleEval& e, const SampleContext& c) {
 }
 }  // namespace
 
-BoundaryTerms::BoundaryTerms(const TopLevel& top, const SampleContext& context, const Poll& poll)
-    : top_(top), c_(context), s_(context.s), p_(context.p), poll_(poll), primary_(new EdgePlan),
+BoundaryTerms::BoundaryTerms(const TopLevel& top, const SampleContext& context, const Poll& poll,
+                             const DepthGuide* guide)
+    : top_(top), c_(context), s_(context.s), p_(context.p), poll_(poll), guide_(guide), primary_(new EdgePlan),
       intersection_(new EdgePlan) {
     for (int l = 0; l < p_.num_lights; ++l) shadow_.emplace_back(new EdgePlan);
     if (s_.edge_spp <= 0) return;
@@ -427,9 +447,17 @@ void BoundaryTerms::plan_primary() {
         });
     }
     drop_coincident(cands, ends);
-    double length = 0;
-    for (const Candidate& c : cands) length += c.weight;
-    primary_->stratify(std::move(cands), s_.edge_spp * length, mix64(s_.seed ^ kPrimaryStream));
+    double length = 0, guided = 0;
+    for (Candidate& c : cands) {
+        length += c.weight;
+        if (guide_ && !seen_behind(*guide_, c)) {
+            c.share = s_.primary_guide_floor;
+            c.weight *= s_.primary_guide_floor;
+        }
+        guided += c.weight;
+    }
+    // the same samples per unit of weight as without the guide: edges with something behind keep their share
+    primary_->stratify(std::move(cands), s_.edge_spp * guided, mix64(s_.seed ^ kPrimaryStream));
 }
 
 bool BoundaryTerms::make_primary(int64_t k, PrimaryEdgeSample& out) const {
@@ -469,7 +497,7 @@ bool BoundaryTerms::make_primary(int64_t k, PrimaryEdgeSample& out) const {
     out.front.x_rest = x;
     out.front.n_rest = Vec3{};
     out.front.mesh = c.mesh;
-    out.weight = primary_->weight;
+    out.weight = primary_->weight / c.share;
     return true;
 }
 

@@ -20,6 +20,7 @@
 #include <memory>
 #include <vector>
 
+#include "depth_guide.h"
 #include "embree_scene.h"
 #include "params.h"
 #include "parallel.h"
@@ -65,7 +66,9 @@ struct EdgePlan;
 // memory does not grow with edge_spp. All arguments must outlive this.
 class BoundaryTerms {
   public:
-    BoundaryTerms(const TopLevel& top, const SampleContext& context, const Poll& poll);
+    // `guide`: what the view's camera samples hit (the primary term's plan uses it), or null
+    BoundaryTerms(const TopLevel& top, const SampleContext& context, const Poll& poll,
+                  const DepthGuide* guide = nullptr);
     ~BoundaryTerms();
     // out += d/dparams of sum_j,c grad_image[j,c] * (boundary part of dI_j,c)
     void add_gradient(const double* grad_image, ParamSet& out) const;
@@ -94,6 +97,7 @@ class BoundaryTerms {
     const Settings& s_;
     const ParamSet& p_;
     const Poll& poll_;
+    const DepthGuide* guide_;
     std::unique_ptr<EdgePlan> primary_, intersection_;
     std::vector<std::unique_ptr<EdgePlan>> shadow_;  // one per light
 };

@@ -22,6 +22,12 @@ constexpr int kRecordChunk = 4096;
 constexpr int kTangentsPerPass = 16;  // sample_eval.h: splat_tangent's kMaxK
 constexpr size_t kPrefetchAhead = 8;  // kept hits between a texel prefetch and its use
 constexpr int kAssembleRows = 32;     // image rows a task of the final assembly sums
+// A DepthGuide notes about this many of a pixel's hits (every spp / kGuideHits-th: a pixel's hits are neighbours)
+constexpr int kGuideHits = 4;
+// Views of at most this many pixels get a DepthGuide. Noting the hits costs in proportion to the
+// pixels; what it saves, and its effect on the noise, was measured a gain at 64^2 and none at 128^2
+// and 256^2 (benchmarks/results_primary_guide.md), where the plan's fixed work weighs less anyway.
+constexpr int64_t kGuideMaxPixels = 96 * 96;
 
 // Rows of samples per task: kBandRows, fewer where that would exceed kTaskSamples (whole
 // packets: below 16 spp a packet spans kPacket rows).
@@ -391,6 +397,30 @@ void Integrator::task_hits(int k, const SampleCache* cache, Consume&& consume) c
     }
 }
 
+Integrator::Guides Integrator::depth_guides() const {
+    Guides out;
+    if (!s_.primary_edges || !(s_.edge_spp > 0) || s_.primary_guide_floor >= 1 ||
+        static_cast<int64_t>(s_.width) * s_.height > kGuideMaxPixels)
+        return out;
+    for (size_t i = 0; i < p_.size() * p_[0].num_views; ++i)
+        out.emplace_back(new DepthGuide(s_.width, s_.height, band_px_));
+    return out;
+}
+
+template <class Consume>
+void Integrator::task_hits(int k, const SampleCache* cache, const Guides& guides, Consume&& consume) const {
+    if (guides.empty()) return task_hits(k, cache, consume);
+    const Task t = task(k);
+    const DepthGuide::Placement placed(context(t.b, t.v));
+    DepthGuide& guide = *guides[t.b * p_[0].num_views + t.v];
+    const uint32_t stride = static_cast<uint32_t>(std::max(1, s_.spp / kGuideHits));
+    uint32_t n = 0;
+    task_hits(k, cache, [&](const HitRecord& r) {
+        if (n++ % stride == 0) guide.note(placed, r);
+        consume(r);
+    });
+}
+
 void Integrator::image(const Poll& poll, SampleCache* keep, ImageOut out) const {
     const double w = 1.0 / s_.spp;
     const int C = s_.channels.count, W = s_.width, H = s_.height;
@@ -458,6 +488,7 @@ std::vector<double> Integrator::tangent(const std::vector<ParamSet>& d, const st
     const size_t per_image = image_values();
     std::vector<double> out(static_cast<size_t>(K) * B * V * per_image, 0.0);
     const double w = 1.0 / s_.spp;
+    const Guides guides = depth_guides(), none;
     // K tangents in passes of up to kTangentsPerPass, sharing each pass's trace and evaluation
     for (int k0 = 0; k0 < K; k0 += kTangentsPerPass) {
         const int Kp = std::min(kTangentsPerPass, K - k0);
@@ -479,7 +510,8 @@ std::vector<double> Integrator::tangent(const std::vector<ParamSet>& d, const st
                     dk[k] = d[(k0 + k) * B + t.b];
                     lk[k] = dl.empty() ? nullptr : dl[k0 + k];
                 }
-                task_hits(task_k, cache, [&](const HitRecord& r) {
+                // the first pass also fills the boundary terms' guides
+                task_hits(task_k, cache, k0 == 0 ? guides : none, [&](const HitRecord& r) {
                     splat_tangent(evaluate_sample(r, c, true), r, c, dk, lk, Kp, w, strip);
                 });
             },
@@ -498,17 +530,18 @@ std::vector<double> Integrator::tangent(const std::vector<ParamSet>& d, const st
                 for (int k = 0; k < K; ++k)
                     terms.add_tangent(d[k * B + b], out.data() + (static_cast<size_t>(k) * B * V + b * V + v) * per_image);
             },
-            poll);
+            guides, poll);
     }
     return out;
 }
 
-void Integrator::run_boundary(const std::function<void(int, int, const BoundaryTerms&)>& f, const Poll& poll) const {
+void Integrator::run_boundary(const std::function<void(int, int, const BoundaryTerms&)>& f, const Guides& guides,
+                              const Poll& poll) const {
     const int B = static_cast<int>(p_.size()), V = p_[0].num_views;
     for (int b = 0; b < B; ++b)
         for (int v = 0; v < V; ++v) {
             const SampleContext c = context(b, v);
-            f(b, v, BoundaryTerms(*tops_[b], c, poll));
+            f(b, v, BoundaryTerms(*tops_[b], c, poll, guides.empty() ? nullptr : guides[b * V + v].get()));
         }
 }
 
@@ -516,6 +549,7 @@ std::vector<ParamSet> Integrator::gradient(const double* grad_image, const Poll&
                                            AppearanceGrad* agrad) const {
     const int n = num_tasks(), B = static_cast<int>(p_.size()), V = p_[0].num_views, nb = num_bands();
     const size_t per_image = image_values();
+    const Guides guides = depth_guides();
     const std::vector<ParamSet> partial = gradient_tasks(
         n, s_.threads, true, poll, agrad,
         [&](int k) {
@@ -523,7 +557,7 @@ std::vector<ParamSet> Integrator::gradient(const double* grad_image, const Poll&
             return GradientTask{context(t.b, t.v), grad_image + static_cast<size_t>(t.b * V + t.v) * per_image,
                                 p_[t.b].zeros()};
         },
-        [&](int k, auto&& f) { task_hits(k, cache, f); });
+        [&](int k, auto&& f) { task_hits(k, cache, guides, f); });
     std::vector<ParamSet> total;
     for (int b = 0; b < B; ++b) {
         ParamSet sum = p_[b].zeros();
@@ -542,14 +576,18 @@ std::vector<ParamSet> Integrator::gradient(const double* grad_image, const Poll&
             [&](int b, int v, const BoundaryTerms& terms) {
                 terms.add_gradient(grad_image + static_cast<size_t>(b * V + v) * per_image, total[b]);
             },
-            poll);
+            guides, poll);
     }
     return total;
 }
 
 std::vector<EdgeCounts> Integrator::edge_counts(const Poll& poll) const {
+    const Guides guides = depth_guides();
+    if (!guides.empty())  // explain() makes no other pass over the hits: this one traces them
+        parallel_for(num_tasks(), s_.threads, [&](int k) { task_hits(k, nullptr, guides, [](const HitRecord&) {}); },
+                     poll);
     std::vector<EdgeCounts> out;
-    run_boundary([&](int, int, const BoundaryTerms& terms) { out.push_back(terms.counts()); }, poll);
+    run_boundary([&](int, int, const BoundaryTerms& terms) { out.push_back(terms.counts()); }, guides, poll);
     return out;
 }
 

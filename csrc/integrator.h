@@ -90,7 +90,15 @@ class Integrator {
     void splat_tasks(int stride, const std::function<void(int, const double*, double*)>& base,
                      const std::function<void(int, const ImageView&)>& f, const Poll& poll, double* out64,
                      float* out32) const;
-    void run_boundary(const std::function<void(int, int, const BoundaryTerms&)>& f, const Poll& poll) const;
+    using Guides = std::vector<std::unique_ptr<DepthGuide>>;
+    // One DepthGuide per element and view when the primary term is on (else none), to be
+    // filled by a pass over all the hits: task_hits with `guides` notes them on the way.
+    Guides depth_guides() const;
+    template <class Consume>
+    void task_hits(int k, const SampleCache* cache, const Guides& guides, Consume&& consume) const;
+    // f(b, v, terms) per element and view; `guides`: from depth_guides, filled
+    void run_boundary(const std::function<void(int, int, const BoundaryTerms&)>& f, const Guides& guides,
+                      const Poll& poll) const;
 
     const MeshList& meshes_;
     Settings s_;

@@ -122,6 +122,9 @@ struct Settings {
     bool primary_edges = false;  // occlusion boundaries seen from the camera
     bool shadow_edges = false;   // shadow boundaries of the point and directional lights
     double edge_spp = 4;         // edge samples per pixel of (projected) edge length
+    // The share of its primary samples a silhouette edge keeps where the camera samples saw
+    // nothing behind it (depth_guide.h); 1: no guide (it is then not built).
+    double primary_guide_floor = 0.25;
     // Meshes whose contour edges each term samples (1 = yes), from the scene
     // analysis (torchigd/terms.py): a mesh that cannot hide or shadow anything
     // has none worth sampling. Empty: every mesh.

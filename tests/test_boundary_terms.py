@@ -177,6 +177,75 @@ def test_shadow_samples_go_where_a_shadow_boundary_is_seen():
     assert alone["shadow_kept"] > 0.1 * alone["shadow_samples"], alone  # 4 % without the pilots
 
 
+def test_primary_samples_go_where_a_surface_is_seen_behind(kernel_constant):
+    """Silhouette edges near which no camera sample hit anything deeper (hidden edges, background
+    behind) get a quarter of their share of the primary samples (csrc/depth_guide.h; floor 1 turns
+    the guide off). Two spheres, one partly behind the other: 3 % of the samples count without it."""
+    sc = scenes.overlapping(64)
+    counts = {}
+    for floor in (1.0, 0.25):
+        kernel_constant("PRIMARY_GUIDE_FLOOR", floor)
+        counts[floor] = torchigd.explain(sc.meshes, sc.cam, {"translation": torch.zeros(2, 3)}, lights=sc.lights,
+                                         terms="primary").edges
+    off, on = counts[1.0], counts[0.25]
+    assert off["primary_kept"] < 0.05 * off["primary_samples"], off
+    assert on["primary_samples"] < 0.5 * off["primary_samples"], (on, off)
+    assert on["primary_kept"] > 0.08 * on["primary_samples"], on
+    assert on["primary_kept"] > 0.8 * off["primary_kept"], (on, off)  # the edges that count keep their samples
+    # larger images get no guide (noting their hits costs more there than it saves)
+    big = scenes.overlapping(128)
+    at_128 = []
+    for floor in (1.0, 0.25):
+        kernel_constant("PRIMARY_GUIDE_FLOOR", floor)
+        at_128.append(torchigd.explain(big.meshes, big.cam, {"translation": torch.zeros(2, 3)}, lights=big.lights,
+                                       terms="primary").edges["primary_samples"])
+    assert at_128[0] == at_128[1], at_128
+
+
+def test_primary_guide_leaves_the_boundary_term_unbiased(kernel_constant):
+    """The guided edges' samples are weighted by their share. A card 1 % of the camera distance in
+    front of a wall: the gap is within the guide's margin, so every edge of the card gets the floor,
+    yet over seeds the primary term's part of the gradient has the same mean as without the guide."""
+    card = scenes.quad((0, 0, 0), (0.3, 0, 0), (0, 0.2, 0), albedo=(0.9, 0.8, 0.3))
+    meshes, cam = [card, scenes.wall(z=-0.024)], scenes._camera(32)
+    lights = [torchigd.PointLight((0.5, 1.0, 2.5), 6.0)]
+    parts, samples = {}, {}
+    for floor in (1.0, 0.25):
+        kernel_constant("PRIMARY_GUIDE_FLOOR", floor)
+        samples[floor] = torchigd.explain(meshes, cam, {"translation": torch.zeros(2, 3)}, lights=lights,
+                                          terms="primary", spp=4).edges["primary_samples"]
+        rows = []
+        for seed in range(16):
+            g = {}
+            for terms in ("primary", "interior"):
+                t = torch.zeros(2, 3, dtype=F64, requires_grad=True)
+                img = torchigd.render(meshes, cam, {"translation": t}, lights=lights, spp=4, seed=seed, terms=terms)
+                (img * smooth_weight(32, 32, seed=1)).sum().backward()
+                g[terms] = t.grad[0].numpy()
+            rows.append(g["primary"] - g["interior"])  # the same interior samples: the boundary part alone
+        parts[floor] = np.array(rows)
+    assert samples[0.25] < 0.3 * samples[1.0], samples  # every edge got the floor
+    mean = {f: p.mean(0) for f, p in parts.items()}
+    se = np.sqrt(sum(p.var(0, ddof=1) / len(p) for p in parts.values()))
+    big = np.abs(mean[1.0]) > 10 * se  # the components the term moves
+    assert big.any(), (mean, se)
+    assert np.all(np.abs(mean[0.25] - mean[1.0])[big] < 4 * se[big]), (mean, se)
+
+
+def test_primary_guide_is_the_same_for_kept_and_retraced_hits(kernel_constant):
+    """The guide is built from the hits the backward walks, whether the forward kept them or the
+    backward traces them again: the same boundary samples, bit for bit."""
+    sc = scenes.bunny_self(32)
+    grads = []
+    for budget_mb in (0, 1024):  # nothing kept, all kept
+        kernel_constant("SAMPLE_CACHE_MB", budget_mb)
+        t = torch.zeros(3, dtype=F64, requires_grad=True)
+        img = torchigd.render(sc.meshes, sc.cam, {"translation": t}, lights=sc.lights, spp=4, terms="primary")
+        (img * img).sum().backward()
+        grads.append(t.grad.clone())
+    assert torch.equal(grads[0], grads[1]), grads
+
+
 def test_auto_skips_shadows_of_meshes_that_cannot_reach_one_another():
     a, b = scenes.sphere(0.2, centre=(-1.0, 0, 0)), scenes.sphere(0.2, centre=(1.0, 0, 0))
     cam = scenes._camera(32, eye=(0, 0, 4))

@@ -44,6 +44,9 @@ CHANNELS = {"rgb": 3, "mask": 1, "depth": 1, "normal": 3, "uv": 2}
 GRAZING_COS = 1e-3      # |cos| of the view angle below which the area Jacobian is clamped
 LIGHT_RMIN_REL = 1e-4   # light distance clamp, relative to the size of the mesh hit
 RAY_EPS_REL = 1e-6      # shadow-ray offset, relative to the size of the mesh hit (plus float32 rounding)
+# The share of the primary boundary samples a silhouette edge keeps where no camera sample
+# saw a surface behind it (csrc/depth_guide.h); 1 turns that guide off (benchmarks compare both).
+PRIMARY_GUIDE_FLOOR = 0.25
 # Hits kept by forwards for their backward or jvp, all renders together; beyond
 # it the oldest are dropped (their backward re-traces). Memory stays bounded at any spp.
 SAMPLE_CACHE_MB = 128
@@ -325,7 +328,7 @@ def _kept_settings(c: Config, seed: int, scene_grad: bool, choice):
         mesh_grad=[1 if g else 0 for g in c.mesh_grad], scene_grad=scene_grad, primary_edges=bool(primary),
         shadow_edges=bool(shadow), edge_spp=float(c.edge_spp), primary_meshes=_mask(primary_meshes),
         shadow_meshes=_mask(shadow_meshes), intersection_pairs=[i for pair in crossing for i in pair],
-        sampler=c.sampler)
+        sampler=c.sampler, primary_guide_floor=PRIMARY_GUIDE_FLOOR)
 
 
 def _mask(flags):
