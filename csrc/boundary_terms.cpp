@@ -211,7 +211,7 @@ struct EdgePlan {
     std::vector<Candidate> cands;
     std::vector<IntersectionSegment> segments;  // intersection term: what cands[i].edge refers to
     Strata strata;
-    double weight = 0;  // primary and intersections: image arc length per sample
+    double weight = 0;  // primary and intersections: image arc length per sample (primary: per unit of share)
     double samples = 0;  // shadows: how many samples, before guide_shadows stratifies
     uint64_t key = 0;
     void stratify(std::vector<Candidate>&& c, double samples, uint64_t stream_key) {

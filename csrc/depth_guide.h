@@ -64,8 +64,8 @@ class DepthGuide {
 
     // Whether a sample in the 3x3 pixels around image point (u, v) hit deeper than z.
     bool deeper_near(double u, double v, double z) const {
-        if (!(std::fabs(u) < 1e9 && std::fabs(v) < 1e9)) return false;
-        const int col = static_cast<int>(std::floor(u)) + band_, row = static_cast<int>(std::floor(v)) + band_;
+        int col, row;
+        if (!cell(u, v, col, row)) return false;
         for (int y = std::max(0, row - 1); y <= std::min(h_ - 1, row + 1); ++y)
             for (int x = std::max(0, col - 1); x <= std::min(w_ - 1, col + 1); ++x) {
                 const uint32_t b = bits_[static_cast<size_t>(y) * w_ + x].load(std::memory_order_relaxed);
@@ -77,10 +77,16 @@ class DepthGuide {
     }
 
   private:
-    int pixel(double u, double v) const {
-        if (!(std::fabs(u) < 1e9 && std::fabs(v) < 1e9)) return -1;
-        const int col = static_cast<int>(std::floor(u)) + band_, row = static_cast<int>(std::floor(v)) + band_;
-        if (col < 0 || col >= w_ || row < 0 || row >= h_) return -1;
+    // The column and row (band included) of image point (u, v); false where it is not a finite point.
+    bool cell(double u, double v, int& col, int& row) const {
+        if (!(std::fabs(u) < 1e9 && std::fabs(v) < 1e9)) return false;
+        col = static_cast<int>(std::floor(u)) + band_;
+        row = static_cast<int>(std::floor(v)) + band_;
+        return true;
+    }
+    int pixel(double u, double v) const {  // its index in bits_, or -1 outside
+        int col, row;
+        if (!cell(u, v, col, row) || col < 0 || col >= w_ || row < 0 || row >= h_) return -1;
         return row * w_ + col;
     }
 
