@@ -246,6 +246,11 @@ def test_a_differentiated_render_with_nothing_in_view_warns():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         torchigd.render(mesh, cam, {"translation": torch.zeros(3, requires_grad=True)}, lights=lights, spp=1)
+    # a visible mesh with its light off is as dark as the background: the message says so too
+    R._warned.discard("nothing")
+    with pytest.warns(UserWarning, match="as dark as the background"):
+        torchigd.render(mesh, cam, {"translation": torch.zeros(3, requires_grad=True), "light_intensity": torch.zeros(1)},
+                        lights=lights, spp=1)
 
 
 # ---- 5. pickling and trimesh conversion --------------------------------------------------------------

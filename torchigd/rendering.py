@@ -181,8 +181,10 @@ def _warn_if_nothing_visible(img, r, config):
     else:
         same = not flat.any()
     if same:
-        _warn_once("nothing", "render: no mesh is visible in any pixel, so the gradient is zero: is the camera "
-                   "looking away, or the object out of the frame (or behind the camera)?", stacklevel=4)
+        # equal rgb cannot tell a mesh out of view from a visible one as dark as the background
+        _warn_once("nothing", "render: every pixel equals the background, so the gradient is likely zero: no mesh "
+                   "is visible (is the camera looking away, or the object out of the frame or behind the camera?), "
+                   "or every visible surface is as dark as the background (are the lights off?)", stacklevel=4)
 
 
 class Samples:
