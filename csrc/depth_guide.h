@@ -14,6 +14,7 @@
 #include <memory>
 #include <vector>
 
+#include "filter.h"
 #include "sample_eval.h"
 
 namespace tigd {
@@ -79,9 +80,9 @@ class DepthGuide {
   private:
     // The column and row (band included) of image point (u, v); false where it is not a finite point.
     bool cell(double u, double v, int& col, int& row) const {
-        if (!(std::fabs(u) < 1e9 && std::fabs(v) < 1e9)) return false;
-        col = static_cast<int>(std::floor(u)) + band_;
-        row = static_cast<int>(std::floor(v)) + band_;
+        if (!within_images(u) || !within_images(v)) return false;
+        col = floor_int(u) + band_;
+        row = floor_int(v) + band_;
         return true;
     }
     int pixel(double u, double v) const {  // its index in bits_, or -1 outside

@@ -176,7 +176,7 @@ def _warn_if_nothing_visible(img, r, config):
     # numpy on the image (see _op._forward_impl): no image-sized torch op, no OpenMP workers left spinning
     flat = _numpy(img)
     if "rgb" in config.outputs:  # the background rounded to the image's dtype, as its misses are
-        bg = _numpy(r.tensors[8].detach().cpu().to(img.dtype)).reshape(-1, 1, 1, 1, 3)
+        bg = _numpy(r.tensors[8].cpu().to(img.dtype)).reshape(-1, 1, 1, 1, 3)
         same = bool((flat[..., :3] == bg).all())
     else:
         same = not flat.any()
