@@ -20,7 +20,10 @@ if not os.path.exists(os.path.join(EMBREE_INCLUDE, "embree3", "rtcore.h")):
 # AVX2) are used: the per-hit shading and the filter taps are arithmetic-bound. TORCHIGD_MARCH
 # overrides (e.g. "x86-64" for a portable build).
 march = os.environ.get("TORCHIGD_MARCH", "native")
-extra = ["-O3", "-fno-math-errno", f"-march={march}", "-Wall", "-Wextra"]
+# inline-unit-growth: GCC stops inlining in a file once it has grown by 40 % through inlining;
+# integrator.cpp's packet loops are instantiated per use, and the backward's guided instances
+# (depth_guide.h) pushed the forward's loop past that limit (it inlined less, 2-3 % slower on Spot).
+extra = ["-O3", "-fno-math-errno", f"-march={march}", "--param", "inline-unit-growth=100", "-Wall", "-Wextra"]
 sanitize = os.environ.get("TORCHIGD_SANITIZE")  # e.g. "address,undefined" for the sanitizer build
 link_extra = []
 if sanitize:

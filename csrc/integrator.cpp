@@ -3,6 +3,7 @@
 #include <cmath>
 #include <limits>
 #include <numeric>
+#include <optional>
 
 #include "boundary_terms.h"
 #include "hit_record.h"
@@ -409,14 +410,16 @@ Integrator::Guides Integrator::depth_guides() const {
 
 template <class Consume>
 void Integrator::task_hits(int k, const SampleCache* cache, const Guides& guides, Consume&& consume) const {
-    if (guides.empty()) return task_hits(k, cache, consume);
+    // One instantiation of the trace whether or not there is a guide (a branch per hit): more
+    // copies of the packet loop in this file made the compiler inline less in the forward's.
     const Task t = task(k);
-    const DepthGuide::Placement placed(context(t.b, t.v));
-    DepthGuide& guide = *guides[t.b * p_[0].num_views + t.v];
+    DepthGuide* guide = guides.empty() ? nullptr : guides[t.b * p_[0].num_views + t.v].get();
+    std::optional<DepthGuide::Placement> placed;
+    if (guide) placed.emplace(context(t.b, t.v));
     const uint32_t stride = static_cast<uint32_t>(std::max(1, s_.spp / kGuideHits));
     uint32_t n = 0;
     task_hits(k, cache, [&](const HitRecord& r) {
-        if (n++ % stride == 0) guide.note(placed, r);
+        if (guide && n++ % stride == 0) guide->note(*placed, r);
         consume(r);
     });
 }
