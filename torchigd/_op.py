@@ -165,10 +165,24 @@ def cached_bytes() -> int:
         return _cached[0]
 
 
-def _tracer():
-    from . import _tracer as t
+_module = []
 
-    return t
+
+def _tracer():
+    """The extension module (imported on first use: importing torchigd does not load it)."""
+    if not _module:
+        from . import _tracer as t
+
+        _module.append(t)
+    return _module[0]
+
+
+def _f64(x: Tensor) -> Tensor:
+    """x detached as a CPU float64 C-contiguous tensor (resolve's already are: then no copy and no op)."""
+    x = x.detach()
+    if x.dtype is not F64 or x.device.type != "cpu" or not x.is_contiguous():
+        x = x.to(device="cpu", dtype=F64).contiguous()
+    return x
 
 
 # ---- the kernels' work, on concrete tensors ---------------------------------------------------------
@@ -203,11 +217,9 @@ class _Call:
         self.config = config
         self.seed = seed
         self.meshes = [mesh_by_uid(u) for u in config.mesh_ids]
-        self.values = {k: v.detach().to(device="cpu", dtype=F64).contiguous() for k, v in zip(TENSORS, tensors)}
-        self.textures = [None if x.numel() == 0 else x.detach().to(device="cpu", dtype=F64).contiguous()
-                         for x in textures]
-        self.vcolors = [None if x.numel() == 0 else x.detach().to(device="cpu", dtype=F64).contiguous()
-                        for x in vcolors]
+        self.values = {k: _f64(v) for k, v in zip(TENSORS, tensors)}
+        self.textures = [None if x.numel() == 0 else _f64(x) for x in textures]
+        self.vcolors = [None if x.numel() == 0 else _f64(x) for x in vcolors]
         self.needs = needs  # per input (TENSORS, textures, vcolors): whether its gradient is wanted
         self.moving = moving  # resolved keys differentiated (the boundary terms' decision)
         self._arrays = {k: v.numpy() for k, v in self.values.items()}
