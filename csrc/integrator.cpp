@@ -15,10 +15,11 @@ namespace tigd {
 
 namespace {
 constexpr int kBandRows = 8;   // rows of samples per task (at most: see band_rows)
-// Tasks a call is cut into at least, where its rows allow. A small image's bands differ widely
+// Bands an image is cut into at least, where its rows allow. A small image's bands differ widely
 // in cost (the object fills the middle ones): 64^2 in 9 bands kept one of 2 threads idle for a
-// fifth of the forward. A constant, not the thread count: the sums' order must not depend on it.
-constexpr int64_t kMinTasks = 32;
+// fifth of the forward. A constant per image, not per call or thread count: the sums' order then
+// depends on neither, and a batch element or view is its single render, bit for bit.
+constexpr int64_t kMinBands = 32;
 constexpr int kPacket = 4;     // 4x4 pixels per packet of 16 rays
 // Samples a task holds at most, unless one row alone holds more: at thousands of spp a band of
 // kBandRows rows took a good part of a second, and Ctrl-C is honoured between tasks.
@@ -34,13 +35,13 @@ constexpr int kGuideHits = 4;
 // and 256^2 (benchmarks/results_primary_guide.md), where the plan's fixed work weighs less anyway.
 constexpr int64_t kGuideMaxPixels = 96 * 96;
 
-// Rows of samples per task: kBandRows, fewer where that would exceed kTaskSamples or make fewer
-// than kMinTasks tasks of the `images` images (whole packets: below 16 spp a packet spans kPacket rows).
-int band_rows(const Settings& s, int band_px, int images) {
+// Rows of samples per task: kBandRows, fewer where that would exceed kTaskSamples or cut the
+// image into fewer than kMinBands bands (whole packets: below 16 spp a packet spans kPacket rows).
+int band_rows(const Settings& s, int band_px) {
     const int64_t per_row = std::max<int64_t>(1, static_cast<int64_t>(s.width + 2 * band_px) * s.spp);
     const int64_t step = s.spp >= 16 ? 1 : kPacket;
     const int64_t fit = kTaskSamples / per_row;
-    const int64_t spread = static_cast<int64_t>(s.height + 2 * band_px) * std::max(1, images) / kMinTasks;
+    const int64_t spread = static_cast<int64_t>(s.height + 2 * band_px) / kMinBands;
     const int64_t rows = std::min<int64_t>({kBandRows, fit, spread}) / step * step;
     return static_cast<int>(std::max(step, rows));
 }
@@ -181,7 +182,7 @@ void splat_strips(const Settings& s, int images, int stride, const std::vector<i
 Integrator::Integrator(const MeshList& meshes, const Settings& settings, const std::vector<ParamSet>& params,
                        const Appearance& look)
     : meshes_(meshes), s_(settings), p_(params), look_(look), band_px_(settings.filter.band()),
-      band_rows_(band_rows(settings, band_px_, params.empty() ? 0 : static_cast<int>(params.size()) * params[0].num_views)) {
+      band_rows_(band_rows(settings, band_px_)) {
     for (const ParamSet& p : p_) tops_.emplace_back(new TopLevel(meshes, p, settings.pivots));
 }
 

@@ -16,7 +16,9 @@
 
 namespace tigd {
 
-constexpr size_t kHitBlock = 4096;  // hits per block
+// Hits per block. A task takes whole blocks: small ones waste little of the budget where bands
+// are short (a 64^2 band of 2 rows holds up to 2,176 samples; a batch of 16 such images, 544 bands).
+constexpr size_t kHitBlock = 1024;
 
 // Memory of released caches, handed to the next one. A render keeps tens of
 // MB of hits for its backward; fresh memory from malloc is faulted in page by

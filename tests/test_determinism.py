@@ -8,23 +8,24 @@ import torchigd
 from conftest import bunny_view
 
 
-def _render_and_grad(mesh, cam, lights, threads, seed=3):
+def _render_and_grad(mesh, cam, lights, threads, seed=3, spp=4):
     t = torch.tensor([0.01, -0.02, 0.0], dtype=torch.float64, requires_grad=True)
-    img = torchigd.render(mesh, cam, {"translation": t}, lights=lights, spp=4, seed=seed, threads=threads)
+    img = torchigd.render(mesh, cam, {"translation": t}, lights=lights, spp=spp, seed=seed, threads=threads)
     (img * img).sum().backward()
     return img.detach().numpy().copy(), t.grad.numpy().copy()
 
 
-def test_bitwise_across_threads_and_calls(bunny):
+@pytest.mark.parametrize("spp", [4, 16])  # packets of 16 pixels in 4-row bands; a pixel's samples, 1-row bands
+def test_bitwise_across_threads_and_calls(bunny, spp):
     cam, lights = bunny_view(bunny, 48)
-    ref_img, ref_grad = _render_and_grad(bunny, cam, lights, threads=1)
+    ref_img, ref_grad = _render_and_grad(bunny, cam, lights, threads=1, spp=spp)
     for threads in (1, 2, 3, 7):
-        img, grad = _render_and_grad(bunny, cam, lights, threads)
+        img, grad = _render_and_grad(bunny, cam, lights, threads, spp=spp)
         assert np.array_equal(img, ref_img), threads
         assert np.array_equal(grad, ref_grad), threads
     # another render in between changes nothing
-    _render_and_grad(bunny, cam, lights, threads=2, seed=99)
-    img, grad = _render_and_grad(bunny, cam, lights, threads=2)
+    _render_and_grad(bunny, cam, lights, threads=2, seed=99, spp=spp)
+    img, grad = _render_and_grad(bunny, cam, lights, threads=2, spp=spp)
     assert np.array_equal(img, ref_img) and np.array_equal(grad, ref_grad)
 
 

@@ -128,14 +128,16 @@ def test_albedo_and_light_intensity_are_linear(ellipsoid):
     assert float((a.grad * a.detach()).sum()) == pytest.approx(float(img.detach().sum()), rel=1e-9)
 
 
-def test_batch_matches_single_renders(ellipsoid):
+@pytest.mark.parametrize("spp", [2, 16])  # the two packet layouts; at 16 spp a band of a 20^2 image is one row
+def test_batch_matches_single_renders(ellipsoid, spp):
     cam, lights = _view(20)
     t = torch.tensor([[[0.0, 0, 0]], [[0.1, 0, 0]], [[0, -0.2, 0.1]]], dtype=F64, requires_grad=True)  # (B, M, 3)
     r = torch.tensor([0.1, 0.2, 0.3], dtype=F64)
-    batch = torchigd.render(ellipsoid, cam, {"translation": t, "rotation": r}, lights=lights, spp=2)
+    batch = torchigd.render(ellipsoid, cam, {"translation": t, "rotation": r}, lights=lights, spp=spp)
     assert batch.shape == (3, 20, 20, 3)
     for b in range(3):
-        single = torchigd.render(ellipsoid, cam, {"translation": t[b, 0].detach(), "rotation": r}, lights=lights, spp=2)
+        single = torchigd.render(ellipsoid, cam, {"translation": t[b, 0].detach(), "rotation": r}, lights=lights,
+                                 spp=spp)
         assert torch.equal(batch[b].detach(), single)
     batch[1].sum().backward()
     assert t.grad[1].abs().sum() > 0 and torch.all(t.grad[0] == 0) and torch.all(t.grad[2] == 0)

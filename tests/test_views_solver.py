@@ -33,17 +33,18 @@ def _cams(size, count=3, dist=5.0):
 LIGHTS = [torchigd.PointLight((3, 4, 5), 60.0), torchigd.AmbientLight(0.05)]
 
 
-def test_cameras_in_one_call_equal_per_camera_renders_bit_for_bit():
+@pytest.mark.parametrize("spp", [2, 16])  # packets of 16 pixels, or of a pixel's own samples (bands of one row)
+def test_cameras_in_one_call_equal_per_camera_renders_bit_for_bit(spp):
     mesh, cams = _polytope(), _cams(20)
     t = torch.tensor([[[0.1, 0, 0]], [[0, 0.2, 0]]], dtype=F64)  # a batch of 2 poses
     ct = torch.tensor([[0.0, 0.1, 0], [0.05, 0, 0], [0, 0, 0.1]], dtype=F64)  # one offset per view
-    out = torchigd.render(mesh, cams, {"translation": t, "camera_translation": ct}, lights=LIGHTS, spp=2,
+    out = torchigd.render(mesh, cams, {"translation": t, "camera_translation": ct}, lights=LIGHTS, spp=spp,
                           outputs=("rgb", "mask"))
     assert out["rgb"].shape == (2, 3, 20, 20, 3) and out["mask"].shape == (2, 3, 20, 20)
     for b in range(2):
         for v, cam in enumerate(cams):
             one = torchigd.render(mesh, cam, {"translation": t[b, 0], "camera_translation": ct[v]}, lights=LIGHTS,
-                                  spp=2, outputs=("rgb", "mask"))
+                                  spp=spp, outputs=("rgb", "mask"))
             assert torch.equal(out["rgb"][b, v], one["rgb"]) and torch.equal(out["mask"][b, v], one["mask"])
 
 
