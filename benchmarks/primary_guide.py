@@ -89,9 +89,7 @@ def main():
     rows_s, rows_t, rows_n = [], [], []
     for label, meshes, cam, lights in scene_list(args.sizes):
         n = len(meshes) if isinstance(meshes, list) else 1
-        p = {"translation": torch.zeros(n, 3) if n > 1 else torch.zeros(3, requires_grad=True)}
-        if n > 1:
-            p["translation"].requires_grad_(True)
+        p = {"translation": torch.zeros((n, 3) if n > 1 else (3,), requires_grad=True)}
         e = [with_floor(f, lambda: torchigd.explain(meshes, cam, p, lights=lights, spp=SPP, terms="primary").edges)()
              for f in FLOORS]
         rows_s.append([label, str(e[0]["primary_edges"])] + [f"{x['primary_samples']} / {x['primary_kept']}" for x in e])

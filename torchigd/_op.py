@@ -165,16 +165,12 @@ def cached_bytes() -> int:
         return _cached[0]
 
 
-_module = []
-
-
+@functools.lru_cache(maxsize=None)
 def _tracer():
     """The extension module (imported on first use: importing torchigd does not load it)."""
-    if not _module:
-        from . import _tracer as t
+    from . import _tracer as t
 
-        _module.append(t)
-    return _module[0]
+    return t
 
 
 def _f64(x: Tensor) -> Tensor:
@@ -446,7 +442,7 @@ def _backward_impl(call: _Call, grad: Tensor, token: int, release: bool = True):
 
 def _tangent_arrays(call: _Call, tangents, K: int) -> tuple:
     """The tangents (each with a leading K) as the C++ arrays, and the appearance tangents."""
-    d = {k: np.ascontiguousarray(t.detach().to(device="cpu", dtype=F64).reshape((K,) + call.values[k].shape).numpy())
+    d = {k: np.ascontiguousarray(_f64(t).reshape((K,) + call.values[k].shape).numpy())
          for k, t in zip(TENSORS, tangents[:len(TENSORS)])}
     M = len(call.meshes)
     rest = tangents[len(TENSORS):]

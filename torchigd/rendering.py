@@ -161,8 +161,8 @@ def render(meshes, cam, params=None, *, lights=(), spp=16, seed=0, filter="gauss
                    "motion of samples across pixel borders (silhouettes, sub-pixel motion); use filter='gaussian' "
                    "or 'tent' for gradients.")
     img, ids, _ = _op.apply(config, seed, keep, r.inputs())
-    if keep and "nothing" not in _warned and not torch.compiler.is_compiling() and not _is_transformed(img):
-        _warn_if_nothing_visible(img, r, config)  # (it warns once: once it has, the check is skipped)
+    if keep and not torch.compiler.is_compiling() and not _is_transformed(img):
+        _warn_if_nothing_visible(img, r, config)
     out = _split(img, ids, config, r.batched, views, r.device)
     return out if outputs is not None else out["rgb"]
 
@@ -173,6 +173,8 @@ def _numpy(x):
 
 
 def _warn_if_nothing_visible(img, r, config):
+    if "nothing" in _warned:  # it warns once: after that the check is work for nothing
+        return
     # numpy on the image (see _op._forward_impl): no image-sized torch op, no OpenMP workers left spinning
     flat = _numpy(img)
     if "rgb" in config.outputs:  # the background rounded to the image's dtype, as its misses are
