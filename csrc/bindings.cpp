@@ -10,6 +10,7 @@
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>
 
+#include <cmath>
 #include <stdexcept>
 #include <string>
 
@@ -71,6 +72,33 @@ std::vector<ParamSet> params_from(const py::dict& d, int extra_axes, const char*
     fill("cam_t", 3 * lay.V, [&](ParamSet& p, const double* s) { std::copy_n(s, p.cam_t.size(), p.cam_t.begin()); });
     fill("intr", 4 * lay.V, [&](ParamSet& p, const double* s) { std::copy_n(s, p.intr.size(), p.intr.begin()); });
     fill("background", 3, [&](ParamSet& p, const double* s) { std::copy_n(s, 3, p.background); });
+    return out;
+}
+
+// What Python asks of every image, read here in one pass over it while it is still in cache:
+// whether all values are finite, and whether every pixel equals the background (rgb on: its
+// first three channels equal the background rounded to the image's type; rgb off: all zero).
+struct ImageSummary {
+    bool finite = true, background_only = true;
+};
+
+template <class T>
+ImageSummary summarize(const T* img, const Settings& s, const std::vector<ParamSet>& p) {
+    ImageSummary out;
+    const int C = s.channels.count;
+    const size_t per = static_cast<size_t>(p[0].num_views) * s.height * s.width;
+    for (size_t b = 0; b < p.size(); ++b) {
+        const T bg[3] = {static_cast<T>(p[b].background[0]), static_cast<T>(p[b].background[1]),
+                         static_cast<T>(p[b].background[2])};
+        const T* x = img + b * per * C;
+        for (size_t i = 0; i < per; ++i, x += C) {
+            for (int c = 0; c < C; ++c) {
+                out.finite &= std::isfinite(x[c]);
+                const bool rgb = s.channels.rgb == 0 && c < 3;
+                out.background_only &= rgb ? x[c] == bg[c] : (s.channels.rgb == 0 || x[c] == T(0));
+            }
+        }
+    }
     return out;
 }
 
@@ -454,7 +482,8 @@ PYBIND11_MODULE(_tracer, m) {
             integrator.image(poll, cache.get(), out);
             return 0;
         });
-        return py::make_tuple(img, ids, cache);
+        const ImageSummary sum = float32 ? summarize(out.f32, s, p) : summarize(out.f64, s, p);
+        return py::make_tuple(img, ids, cache, sum.finite, sum.background_only);
     }, py::arg("meshes"), py::arg("settings"), py::arg("params"), py::arg("looks"), py::arg("cache_bytes") = 0,
        py::arg("float32") = false);
 

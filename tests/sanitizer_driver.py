@@ -58,7 +58,7 @@ for (w, h) in ((1, 1), (7, 3), (33, 17)):
             for lk in (looks, plain):
                 s = settings(w, h, filt, 3, 2, 3, edges, channels=(1, 1, 1, 1, 1, 1), kinds=[0, 1, 2])
                 p = params(2, 3, t=np.array([[0.0, 0, 0], [0.5, 0.2, -0.3]]), B=2, V=2)
-                img, ids, cache = T.render_image([mesh, mesh], s, p, lk, budget)
+                img, ids, cache, _, _ = T.render_image([mesh, mesh], s, p, lk, budget)
                 g, ag = T.render_gradient([mesh, mesh], s, p, lk, np.ones(img.shape), cache)
                 d = T.render_tangent([mesh, mesh], s, p, lk, tangents(p, 3), None, cache)
                 assert np.all(np.isfinite(img)) and np.all(np.isfinite(d)) and all(np.all(np.isfinite(v)) for v in g.values())

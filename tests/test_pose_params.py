@@ -214,3 +214,23 @@ def test_render_rotations_are_the_torch_formula_in_one_node(scale):
     # torch.func sees the torch formula; a tensor without grad skips autograd altogether
     torch.testing.assert_close(torch.func.vmap(rotation_matrices)(w.detach()), R0.detach(), rtol=0, atol=2e-15)
     assert rotation_matrices(w.detach()).grad_fn is None
+
+
+def test_render_rotations_cast_and_reshape_inside_their_one_node():
+    """A float32 (3,) rotation becomes float64 (1, 1, 3, 3) matrices in that one node: the values of the
+    torch formula on the widened vector, and a float32 gradient of the user's shape, forward mode too."""
+    from torchigd.rotations import _Rodrigues, rotation_matrices
+
+    w = torch.tensor([0.3, -0.2, 0.1], dtype=torch.float32, requires_grad=True)
+    R = rotation_matrices(w, (1, 1, 3))
+    assert R.shape == (1, 1, 3, 3) and R.dtype == F64 and R.grad_fn.name() == "_RodriguesBackward"
+    w64 = w.detach().double().requires_grad_()
+    R0 = torchigd.axis_angle_to_matrix(w64.reshape(1, 1, 3))
+    torch.testing.assert_close(R, R0, rtol=0, atol=2e-15)
+    g = torch.randn(1, 1, 3, 3, dtype=F64, generator=torch.Generator().manual_seed(1))
+    (g1,) = torch.autograd.grad(R, w, g)
+    (g0,) = torch.autograd.grad(R0, w64, g)
+    assert g1.dtype == torch.float32 and g1.shape == (3,)
+    torch.testing.assert_close(g1, g0.float(), rtol=1e-6, atol=1e-7)
+    x = torch.tensor([0.3, -0.2, 0.1], dtype=F64, requires_grad=True)
+    assert gradcheck(lambda v: _Rodrigues.apply(v, (1, 3)), (x,), check_forward_ad=True)

@@ -26,6 +26,9 @@ def _scene(size=16):
 
 def test_the_backward_frees_the_kept_hits_and_pending_ones_stay_bounded():
     mesh, cam, lights = _scene(32)
+    with _op._lock:  # earlier tests' renders never differentiated may fill the budget: its eviction would hide ours
+        _op._caches.clear()
+        _op._cached[0] = 0
     base = _op.cached_bytes()
     t = torch.zeros(3, requires_grad=True)
     img = torchigd.render(mesh, cam, {"translation": t}, lights=lights, spp=64)
@@ -194,6 +197,57 @@ def test_bfloat16_params_render_and_differentiate():
     away = torchigd.Camera.look_at((0, 0, 4), (0, 0, 8), fov=40, width=8, height=8)
     with pytest.warns(UserWarning, match="no mesh is visible"):  # 0.1 is not a bfloat16: compared as one
         torchigd.render(mesh, away, {"translation": t}, lights=lights, spp=1, background=0.1)
+
+
+@pytest.mark.parametrize("outputs", [None, ("mask",), ("rgb", "depth")])
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+def test_the_kernels_image_summary_is_what_numpy_finds(outputs, dtype):
+    """render_image says whether every pixel is the background (the nothing-visible warning reads it):
+    the rgb channels against the background rounded to the image's dtype, or all zero without rgb."""
+    mesh, cam, lights = _scene(8)
+    away = torchigd.Camera.look_at((0, 0, 4), (0, 0, 8), fov=40, width=8, height=8)
+    seen = set()
+    for c in (cam, away):
+        for bg in (0.0, 0.1):
+            t = torch.zeros(3, dtype=dtype, requires_grad=True)
+            out = torchigd.render(mesh, c, {"translation": t}, lights=lights, spp=1, background=bg, outputs=outputs)
+            first = out if outputs is None else out[outputs[0]]  # a view at the kernel image's start
+            flag = _op.background_only(first)
+            if outputs is None or "rgb" in outputs:
+                rgb = (out if outputs is None else out["rgb"]).detach().numpy()
+                expected = bool((rgb == np.asarray(bg, dtype=rgb.dtype)).all())
+            else:
+                expected = not out["mask"].detach().numpy().any()
+            assert flag is expected
+            seen.add(flag)
+    assert seen == {True, False}
+    t16 = torch.zeros(3, dtype=torch.float16, requires_grad=True)  # rounded after the kernel: checked in Python
+    assert _op.background_only(torchigd.render(mesh, cam, {"translation": t16}, lights=lights, spp=1)) is None
+
+
+def test_renders_without_params_keep_their_constants_per_scene_background_and_dtype():
+    from torchigd import params as P
+
+    mesh, cam, lights = _scene(8)
+    ms, ls = torchigd.scene.as_mesh_list(mesh), torchigd.scene.as_light_list(lights)
+    r = P.resolve({}, ms, ls, [cam])
+    assert r.constant and P.resolve(None, ms, ls, [cam]) is r and P.resolve({}, ms, ls, [cam], 0.5) is not r
+    assert not P.resolve({"translation": torch.zeros(3)}, ms, ls, [cam]).constant
+    a, b = (torchigd.render(mesh, cam, {}, lights=lights, spp=2) for _ in range(2))
+    assert torch.equal(a, b)
+    c = torchigd.render(mesh, cam, {}, lights=lights, spp=2, background=0.5)
+    empty = a == 0  # pixels no sample of which hit the sphere: the other background there
+    assert empty.any() and float((c[empty] - 0.5).abs().max()) < 0.01  # (a few see an unlit part too)
+    with pytest.raises(ValueError, match="background"):
+        torchigd.render(mesh, cam, {}, lights=lights, spp=2, background=float("nan"))
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    try:
+        d = torchigd.render(mesh, cam, {}, lights=lights, spp=2)
+    finally:
+        torch.set_default_dtype(old)
+    assert d.dtype == F64 and torch.allclose(d.float(), a, rtol=1e-6, atol=1e-6)
+    assert torch.equal(torchigd.render(mesh, cam, {"translation": torch.zeros(3)}, lights=lights, spp=2), a)
 
 
 def test_a_param_changed_in_place_before_the_backward_raises():

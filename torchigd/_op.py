@@ -272,6 +272,14 @@ class _Call:
         return self._arrays
 
     def looks(self, grads=False) -> list:
+        """The C++ Look of each mesh (made once per call and gradient choice: a kept call renders again)."""
+        key = (grads, tuple(self.needs) if grads and self.needs is not None else None)
+        kept = self.__dict__.setdefault("_looks", {})
+        if key not in kept:
+            kept[key] = self._make_looks(grads)
+        return kept[key]
+
+    def _make_looks(self, grads) -> list:
         T = _tracer()
         out = []
         for m, mesh in enumerate(self.meshes):
@@ -359,28 +367,45 @@ def _forward_impl(call: _Call, keep: bool):
     c = call.config
     dtype = out_dtype(c)
     float32 = dtype != F64
+    no_ids = torch.empty(0, dtype=torch.int32)  # made before the render, while the interpreter's caches are warm
     if c.records:
         looks = call.looks()
         img = torch.stack([torch.from_numpy(_tracer().shade_image(call.records(), call.settings(False),
                                                                   call.element(b).arrays(), looks))
                            for b in range(call.batch)])
-        ids, cache = None, None
+        ids, cache, finite = None, None, None
     else:
         budget = int(SAMPLE_CACHE_MB * 2**20) if keep else 0  # the kernel keeps no more than its hits fill
-        img, ids, cache = _tracer().render_image(call.bvhs(), call.settings(False), call.arrays(), call.looks(),
-                                                 budget, float32)
+        img, ids, cache, finite, background_only = _tracer().render_image(call.bvhs(), call.settings(False),
+                                                                          call.arrays(), call.looks(), budget, float32)
         img = torch.from_numpy(img)
     out = img.to(dtype)
-    # numpy, not torch, on image-sized arrays: torch's OpenMP workers spin after each parallel op
-    # and take the cores from the next render's threads (a third of a 64^2 render's time)
-    finite = np.isfinite(img.numpy()).all() if out.dtype == img.dtype else bool(torch.isfinite(out).all())
+    _summary.of = None
+    if out.dtype != img.dtype or finite is None:  # rounded to float16 / bfloat16 (or shaded): checked here
+        # numpy, not torch, where it can on image-sized arrays: torch's OpenMP workers spin after each
+        # parallel op and take the cores from the next render's threads (a third of a 64^2 render's time)
+        finite = np.isfinite(img.numpy()).all() if out.dtype == img.dtype else bool(torch.isfinite(out).all())
+    else:  # the kernel's own summary of the image it returned (bindings.cpp: summarize)
+        _summary.of = (out.data_ptr(), background_only)
     if not finite:
         top = float(img.abs().max())
         raise ValueError(f"params: the image (largest value {top:.3g}) does not fit in {dtype}; use float64 "
                          "params or dimmer lights")
     token = _keep(cache) if cache is not None else 0
-    ids = torch.from_numpy(ids) if ids is not None else torch.empty(0, dtype=torch.int32)
+    ids = torch.from_numpy(ids) if ids is not None else no_ids
     return out, ids, torch.scalar_tensor(token, dtype=torch.int64)
+
+
+# The last kernel image's "every pixel is the background" (rendering._warn_if_nothing_visible), with the
+# address of the image it describes, per thread (None after an image the kernel did not summarize).
+_summary = threading.local()
+
+
+def background_only(img: Tensor):
+    """Whether every pixel of `img` equals the background, as the kernel found when it made that image
+    (None when it did not: another image, or one rounded to float16 / bfloat16 since)."""
+    of = getattr(_summary, "of", None)
+    return of[1] if of is not None and of[0] == img.data_ptr() else None
 
 
 def _eager_call(config: Config, seed: int, inputs) -> _Call:
@@ -389,8 +414,22 @@ def _eager_call(config: Config, seed: int, inputs) -> _Call:
     return _Call(config, seed, inputs[:n], inputs[n:n + M], inputs[n + M:])
 
 
-def _eager_forward(config: Config, seed: int, keep: bool, inputs):
-    return _forward_impl(_eager_call(config, seed, inputs), keep)
+def _eager_forward(config: Config, seed: int, keep: bool, inputs, kept=None):
+    """The forward on concrete tensors; `kept`: a dict that outlives the call (params.Resolved.kept of
+    constant inputs, which are the same tensors every call): their conversion and checks are made once."""
+    if kept is None:
+        return _forward_impl(_eager_call(config, seed, inputs), keep)
+    from .scene import mesh_by_uid
+
+    made = kept.get("call")
+    if made is None:  # the converted tensors only: a _Call holds its meshes, which must not outlive their user
+        call = _eager_call(config, seed, inputs)
+        kept["call"] = {k: call.__dict__[k] for k in ("values", "textures", "vcolors", "_arrays")}
+    else:
+        call = _Call.__new__(_Call)
+        call.__dict__.update(made, config=config, seed=seed, needs=None, moving=None,
+                             meshes=[mesh_by_uid(u) for u in config.mesh_ids])
+    return _forward_impl(call, keep)
 
 
 # Estimator.forward hands its _Call to setup_context (which autograd runs right after it, on the
@@ -713,10 +752,13 @@ for _fn in (Estimator.forward, _NoSecondOrder.forward):
     _fn.__signature__ = inspect.signature(_fn)
 
 
-def apply(config: Config, seed: int, keep: bool, inputs):
-    """((B, V, H, W, C) image, ids, token) = the estimator at ``inputs``."""
+def apply(config: Config, seed: int, keep: bool, inputs, kept=None):
+    """((B, V, H, W, C) image, ids, token) = the estimator at ``inputs``; `kept`: they are the scene's own
+    constants, through which nothing can be differentiated (params.Resolved.constant), and this their dict."""
+    if kept is not None and not torch.compiler.is_compiling():
+        return _eager_forward(config, seed, keep, inputs, kept)
     if (not keep and not torch.compiler.is_compiling() and not _forward_ad_active()
-            and not any(x.requires_grad or _wrapped(x) for x in inputs)):  # nothing can be differentiated: no node
+                    and not any(x.requires_grad or _wrapped(x) for x in inputs)):  # nothing can be differentiated: no node
         return _eager_forward(config, seed, keep, inputs)
     if torch.compiler.is_compiling():
         if not any(x.requires_grad for x in inputs):  # nothing to differentiate: the kernel alone

@@ -42,8 +42,9 @@ would overflow raises.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -53,6 +54,7 @@ from . import _checks
 from .rotations import rotation_matrices
 
 MESH_KEYS = ("translation", "rotation", "albedo")
+ROTATION_KEYS = ("rotation", "camera_rotation")
 CAMERA_KEYS = ("camera_translation", "camera_rotation", "camera_focal", "camera_principal")
 LIGHT_KEYS = ("light_intensity", "light_position", "light_direction")
 APPEARANCE_KEYS = ("texture", "vertex_colors")
@@ -74,6 +76,8 @@ class Resolved:
     dtype: torch.dtype   # of the returned image
     device: torch.device
     mesh_grad: tuple     # per mesh: whether any of its parameters may be differentiated
+    constant: bool = False  # made of the scene's own constants alone: nothing can be differentiated
+    kept: dict = None       # with `constant`: what the kernel calls made of these tensors keep (_op._eager_forward)
 
     def inputs(self) -> list:
         return list(self.tensors) + list(self.textures) + list(self.vertex_colors)
@@ -143,29 +147,40 @@ def _hint(key: str, shape: tuple, count: int, width: int, mesh=None) -> str:
 
 def _items(key: str, value, count: int, width: int, what: str, shared: bool = False, greys: bool = False,
            mesh=None):
-    """(B or None, tensor of shape (B?, count, width)) for one params value.
+    """(B or None, the shape (b, c, w) to reshape one params value to, the (b, count, width) to expand
+    that to) for one params value: b is B for a batch, else 1; c is 1 where one row is broadcast.
 
     Unbatched forms: (count, width); (width,) when count == 1 or ``shared``
     (then broadcast); with ``greys`` also (count,) and, when count == 1, ().
     Batched: (B, count, width) only."""
     shape = tuple(value.shape)
-    forms = [(count, width)] + ([(width,)] if count == 1 or shared else []) + \
-        ([(count,)] + ([()] if count == 1 else []) if greys else [])
+    full = (1, count, width)
     if shape == (count, width):
-        return None, value
-    if shape == (width,) and (count == 1 or shared):  # (no expand of one row: each view is an autograd node)
-        return None, value.reshape(1, width) if count == 1 else value.reshape(1, width).expand(count, width)
+        return None, full, full
+    if shape == (width,) and (count == 1 or shared):
+        return None, (1, 1, width), full
     if greys and shape == (count,):
-        return None, value.reshape(count, 1).expand(count, width)
+        return None, (1, count, 1), full
     if greys and count == 1 and shape == ():
-        return None, value.reshape(1, 1).expand(1, width)
+        return None, (1, 1, 1), full
     if len(shape) == 3 and shape[1:] == (count, width):
         if shape[0] == 0:
             raise ValueError(f"params[{key!r}]: an empty batch")
-        return shape[0], value
+        return shape[0], shape, shape
+    forms = [(count, width)] + ([(width,)] if count == 1 or shared else []) + \
+        ([(count,)] + ([()] if count == 1 else []) if greys else [])
     pretty = " or ".join(str(f) for f in forms) + f", or (B, {count}, {width}) for a batch of B"
     raise ValueError(f"params[{key!r}]: expected shape {pretty} for {count} {what}, got {shape}"
                      + _hint(key, shape, count, width, mesh))
+
+
+def _in_layout(value, shape: tuple, full: tuple) -> torch.Tensor:
+    """A params value as float64 (b, count, width): the cast first, then one view and at most one
+    expand (each op is an autograd node and a backward step)."""
+    x = value.to(device="cpu", dtype=F64)
+    if tuple(x.shape) != shape:
+        x = x.reshape(shape)
+    return x if shape == full else x.expand(full)
 
 
 def _per_mesh_list(key: str, value, meshes, default):
@@ -281,6 +296,8 @@ class _SceneConstants:
     cam_R: torch.Tensor
     cam_t: torch.Tensor
     intr: torch.Tensor
+    # resolve() without params, per (background, default dtype): constants only, so kept too
+    unposed: dict = field(default_factory=dict, compare=False)
 
 
 def _stack_constants(meshes, lights, cameras) -> _SceneConstants:
@@ -320,8 +337,78 @@ def _scene_constants(meshes, lights, cameras) -> _SceneConstants:
     return made
 
 
+@functools.lru_cache(maxsize=64)
+def _specs(M: int, V: int, L: int, P: int, D: int) -> dict:
+    """Per params key: (count, width, what, shared, greys) for M meshes, V cameras, L lights (P point, D directional)."""
+    return {
+        "translation": (M, 3, "mesh(es)", False, False), "rotation": (M, 3, "mesh(es)", False, False),
+        "albedo": (M, 3, "mesh(es)", False, False),
+        "camera_translation": (V, 3, "camera(s)", True, False), "camera_rotation": (V, 3, "camera(s)", True, False),
+        "camera_focal": (V, 2, "camera(s)", True, False), "camera_principal": (V, 2, "camera(s)", True, False),
+        "light_intensity": (L, 3, "light(s)", False, True),
+        "light_position": (P, 3, "point light(s)", False, False),
+        "light_direction": (D, 3, "directional light(s)", False, False),
+    }
+
+
 def resolve(params, meshes, lights, cameras, background=0.0) -> Resolved:
     """The kernels' inputs for these params (see the module docstring for the shapes)."""
+    if not params and isinstance(params, (dict, type(None))) and _is_number_rgb(background) \
+            and not torch.compiler.is_compiling():
+        return _unposed(meshes, lights, cameras, background)
+    key = _signature(params, meshes, lights, cameras, background)
+    layout = _layouts.get(key) if key is not None else None
+    if layout is not None:  # checked before: its tensors alone
+        return _assemble(layout, params, {}, [None] * len(meshes), [None] * len(meshes), meshes, lights, cameras)
+    r, layout = _resolve(params, meshes, lights, cameras, background)
+    if key is not None:
+        if len(_layouts) >= 64:
+            _layouts.clear()
+        _layouts[key] = layout
+    return r
+
+
+# _Layouts by _signature: a render loop passes params of the same keys, shapes and dtypes every step.
+_layouts: dict = {}
+
+
+def _signature(params, meshes, lights, cameras, background):
+    """What a _Layout depends on, for params that are a dict of floating tensors only (no lists, textures
+    or vertex colours) and a background of Python numbers; None for any other call (checked in full)."""
+    if not isinstance(params, dict) or not _is_number_rgb(background) or torch.compiler.is_compiling():
+        return None
+    entries = []
+    for k, v in params.items():
+        if k not in KEYS or k in APPEARANCE_KEYS or not isinstance(v, torch.Tensor) or not v.is_floating_point() \
+                or v.is_complex():
+            return None
+        entries.append((k, tuple(v.shape), v.dtype, v.device))
+    return (len(meshes), len(cameras), tuple(l.kind for l in lights), tuple(entries), background,
+            torch.get_default_dtype())
+
+
+def _is_number_rgb(value) -> bool:
+    """A background given as Python numbers (a scalar or 3), which resolve() can key a cache on."""
+    def number(x):
+        return isinstance(x, (int, float)) and not isinstance(x, bool)
+    return number(value) or (isinstance(value, tuple) and len(value) == 3 and all(number(x) for x in value))
+
+
+def _unposed(meshes, lights, cameras, background) -> Resolved:
+    """resolve() without params: the scene's own constants, made once per scene and background (the
+    same tensors every call, so that their conversion for the kernels is kept too: _op._eager_forward)."""
+    _constant_rgb(background)  # its checks, every call
+    kept = _scene_constants(meshes, lights, cameras).unposed
+    key = (background, torch.get_default_dtype())
+    r = kept.get(key)
+    if r is None:
+        r = kept[key] = dataclasses.replace(_resolve({}, meshes, lights, cameras, background)[0], constant=True,
+                                            kept={})
+    return r
+
+
+def _resolve(params, meshes, lights, cameras, background):
+    """(Resolved, its _Layout): the checks of every argument, then the tensors."""
     raw = _checked(params)
     M, L, V = len(meshes), len(lights), len(cameras)
     point = [i for i, l in enumerate(lights) if l.kind == 0]
@@ -352,48 +439,79 @@ def resolve(params, meshes, lights, cameras, background=0.0) -> Resolved:
         if isinstance(x, torch.Tensor) and x.device != device:
             raise ValueError(f"params: tensors on {x.device} and {device}; put them on one device")
 
-    def to64(x):
-        return x.to(device="cpu", dtype=F64)
-
-    specs = {  # key: (count, width, what, shared, greys)
-        "translation": (M, 3, "mesh(es)", False, False), "rotation": (M, 3, "mesh(es)", False, False),
-        "albedo": (M, 3, "mesh(es)", False, False),
-        "camera_translation": (V, 3, "camera(s)", True, False), "camera_rotation": (V, 3, "camera(s)", True, False),
-        "camera_focal": (V, 2, "camera(s)", True, False), "camera_principal": (V, 2, "camera(s)", True, False),
-        "light_intensity": (L, 3, "light(s)", False, True),
-        "light_position": (len(point), 3, "point light(s)", False, False),
-        "light_direction": (len(directional), 3, "directional light(s)", False, False),
-    }
-    items, sizes = {}, {}
-    mesh_rows = [[False] * M]
+    specs = _specs(M, V, L, len(point), len(directional))
+    forms, sizes = {}, {}
     for k, v in values.items():
         count, width, what, shared, greys = specs[k]
         if count == 0:
             raise ValueError(f"params[{k!r}]: the scene has no {what}")
-        B, item = _items(k, v, count, width, what, shared, greys, meshes[0] if M == 1 else None)
-        if B is not None:
-            sizes[k] = B
-        items[k] = to64(item)
-        if k in MESH_KEYS:
-            mesh_rows.append(_rows_tracked(v, M) if B is None else [_tracked(v)] * M)
-    defaults = {"translation": lambda m: torch.zeros(3, dtype=F64), "rotation": lambda m: torch.zeros(3, dtype=F64),
-                "albedo": lambda m: meshes[m]._albedo_t}
-    for k, v in lists.items():
-        rows, tracked = _per_mesh_list(k, v, meshes, defaults[k])
-        items[k] = torch.stack([to64(r) for r in rows])
-        mesh_rows.append(tracked)
-    for x_m, (tex, vc) in enumerate(zip(textures, vcolors)):
-        mesh_rows.append([m == x_m and any(x is not None and _tracked(x) for x in (tex, vc)) for m in range(M)])
+        forms[k] = _items(k, v, count, width, what, shared, greys, meshes[0] if M == 1 else None)
+        if forms[k][0] is not None:
+            sizes[k] = forms[k][0]
     B = max(sizes.values()) if sizes else 1
     for k, b in sizes.items():
         if b != B:
             other = next(o for o, ob in sizes.items() if ob == B)
             raise ValueError(f"params[{k!r}]: batch size {b} differs from the batch size {B} of params[{other!r}]")
+    bg = bg.to(device="cpu", dtype=F64).reshape(1, -1)  # (1, 1) or (1, 3); a tensor's is this call's (never kept)
+    layout = _Layout(tuple(point), tuple(directional), forms, B, dtype, device, bg)
+    return _assemble(layout, values, lists, textures, vcolors, meshes, lights, cameras), layout
 
-    def batched(x, tail):  # (B, *tail) from (*tail) or (B, *tail)
-        if x.dim() == len(tail) + 1:
-            return x
-        return x.unsqueeze(0) if B == 1 else x.unsqueeze(0).expand((B,) + tuple(tail))
+
+@dataclass(frozen=True)
+class _Layout:
+    """What resolve() finds from the params' keys, shapes, dtypes and devices and the scene's counts
+    alone: the same for every step of a render loop, so kept per such signature (resolve)."""
+
+    point: tuple         # indices of the point lights
+    directional: tuple   # and of the directional ones
+    forms: dict          # per tensor value: (B or None, shape, full) of _items
+    B: int
+    dtype: torch.dtype
+    device: torch.device
+    bg: torch.Tensor     # the background, float64 (1, 1) or (1, 3)
+
+
+def _assemble(layout: _Layout, values, lists, textures, vcolors, meshes, lights, cameras) -> Resolved:
+    """The kernels' tensors from params values of that layout (torch ops: differentiable)."""
+    M, L, V, B = len(meshes), len(lights), len(cameras), layout.B
+    point, directional = layout.point, layout.directional
+
+    def to64(x):
+        return x.to(device="cpu", dtype=F64)
+
+    items, rotations = {}, {}
+    mesh_rows = [[False] * M]
+    for k, v in values.items():
+        b, shape, full = layout.forms[k]
+        if k in ROTATION_KEYS:  # cast and reshaped inside the rotation's one node
+            rotations[k] = (v, shape, full)
+        else:
+            items[k] = _in_layout(v, shape, full)
+        if k in MESH_KEYS:
+            mesh_rows.append(_rows_tracked(v, M) if b is None else [_tracked(v)] * M)
+    defaults = {"translation": lambda m: torch.zeros(3, dtype=F64), "rotation": lambda m: torch.zeros(3, dtype=F64),
+                "albedo": lambda m: meshes[m]._albedo_t}
+    for k, v in lists.items():
+        rows, tracked = _per_mesh_list(k, v, meshes, defaults[k])
+        stacked = torch.stack([to64(r) for r in rows])[None]
+        if k in ROTATION_KEYS:
+            rotations[k] = (stacked, (1, M, 3), (1, M, 3))
+        else:
+            items[k] = stacked
+        mesh_rows.append(tracked)
+    for x_m, (tex, vc) in enumerate(zip(textures, vcolors)):
+        mesh_rows.append([m == x_m and any(x is not None and _tracked(x) for x in (tex, vc)) for m in range(M)])
+
+    def batched(x, tail):  # (B, *tail) from (1, *tail) or (B, *tail)
+        return x if x.shape[0] == B else x.expand((B,) + tuple(tail))
+
+    def rotation(key, count):  # (B, count, 3, 3) matrices
+        v, shape, full = rotations[key]
+        R = rotation_matrices(v, shape)
+        if shape != full:
+            R = R.expand(full + (3,))
+        return batched(R, (count, 3, 3))
 
     k = _scene_constants(meshes, lights, cameras)
 
@@ -401,7 +519,7 @@ def resolve(params, meshes, lights, cameras, background=0.0) -> Resolved:
         return x if B == 1 else x.expand((B,) + tuple(x.shape[1:]))
 
     t = batched(items["translation"], (M, 3)) if "translation" in items else lead(k.t)
-    R = rotation_matrices(batched(items["rotation"], (M, 3))) if "rotation" in items else lead(k.R)
+    R = rotation("rotation", M) if "rotation" in rotations else lead(k.R)
     albedo = batched(items["albedo"], (M, 3)) if "albedo" in items else lead(k.albedo)
     vec = lead(k.light_vec)
     for key, idx in (("light_position", point), ("light_direction", directional)):
@@ -411,8 +529,8 @@ def resolve(params, meshes, lights, cameras, background=0.0) -> Resolved:
             vec = torch.stack(cols, 1)
     light_I = batched(items["light_intensity"], (L, 3)) if "light_intensity" in items else lead(k.light_I)
     cam_R, cam_t = lead(k.cam_R), lead(k.cam_t)
-    if "camera_rotation" in items:
-        cam_R = rotation_matrices(batched(items["camera_rotation"], (V, 3))) @ cam_R
+    if "camera_rotation" in rotations:
+        cam_R = rotation("camera_rotation", V) @ cam_R
     if "camera_translation" in items:
         cam_t = cam_t + batched(items["camera_translation"], (V, 3))
     intr = lead(k.intr)
@@ -421,11 +539,11 @@ def resolve(params, meshes, lights, cameras, background=0.0) -> Resolved:
         principal = batched(items["camera_principal"], (V, 2)) if "camera_principal" in items else \
             intr[..., 2:].expand(B, V, 2)
         intr = torch.cat([focal, principal], -1)
-    background = to64(bg).reshape(-1).expand(3).expand(B, 3)
+    background = layout.bg.expand(B, 3)
     mesh_grad = tuple(any(rows[m] for rows in mesh_rows) for m in range(M))
     tensors = [R, t, albedo, vec, light_I, cam_R, cam_t, intr, background]
     def given(x):  # an empty tensor each (autograd.Function inputs must be distinct) where the mesh's own is used
         return torch.zeros(0, dtype=F64) if x is None else to64(x)
 
     return Resolved([x.contiguous() for x in tensors], [given(x) for x in textures], [given(x) for x in vcolors],
-                    bool(sizes), dtype, device, mesh_grad)
+                    any(f[0] is not None for f in layout.forms.values()), layout.dtype, layout.device, mesh_grad)

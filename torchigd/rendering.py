@@ -11,6 +11,7 @@ evaluate R(t; t0) away from t0 (used by gradcheck).
 """
 from __future__ import annotations
 
+import functools
 import warnings
 
 import numpy as np
@@ -70,16 +71,28 @@ def _seed(seed) -> int:
 
 def _config(meshes, lights, cams, outputs, spp, filter, threads, terms, edge_spp, dtype, mesh_grad, records=0,
             sampler="mirrored"):
+    key = (tuple(m._uid for m in meshes), tuple(l.kind for l in lights), cams[0].width, cams[0].height, outputs, spp,
+           filter, threads, terms, edge_spp, dtype, tuple(mesh_grad), records, sampler)
+    try:
+        hash(key)
+    except TypeError:  # an unhashable argument: checked (and refused) without the cache
+        return _make_config.__wrapped__(*key)
+    return _make_config(*key)
+
+
+@functools.lru_cache(maxsize=256, typed=True)  # typed: spp=True must not find spp=1's config
+def _make_config(mesh_ids, light_kinds, width, height, outputs, spp, filter, threads, terms, edge_spp, dtype,
+                 mesh_grad, records, sampler):
+    """The Config of a call, checked; kept, since a render loop asks for the same one every step."""
     spp = _checks.positive_int(spp, "spp", _checks.MAX_SPP)
     if not isinstance(filter, str) or filter not in FILTERS:
         raise ValueError(f"filter: expected one of {sorted(FILTERS)}, got {filter!r}")
     if not isinstance(sampler, str) or sampler not in SAMPLERS:
         raise ValueError(f"sampler: expected one of {sorted(SAMPLERS)}, got {sampler!r}")
     threads = 0 if threads is None else _checks.positive_int(threads, "threads")
-    return Config(tuple(m._uid for m in meshes), tuple(l.kind for l in lights), cams[0].width, cams[0].height, spp,
-                  FILTERS[filter], outputs, threads, check_terms(terms),
+    return Config(mesh_ids, light_kinds, width, height, spp, FILTERS[filter], outputs, threads, check_terms(terms),
                   _checks.non_negative_float(edge_spp, "edge_spp", _checks.MAX_SPP), str(dtype).split(".")[-1],
-                  records, tuple(mesh_grad), SAMPLERS[sampler])
+                  records, mesh_grad, SAMPLERS[sampler])
 
 
 def _may_differentiate(r) -> bool:
@@ -155,12 +168,12 @@ def render(meshes, cam, params=None, *, lights=(), spp=16, seed=0, filter="gauss
     r = resolve(params, meshes, lights, cams, background)
     config = _config(meshes, lights, cams, names, spp, filter, threads, terms, edge_spp, r.dtype, r.mesh_grad,
                      sampler=sampler)
-    keep = _may_differentiate(r)
+    keep = not r.constant and _may_differentiate(r)
     if keep and filter == "box":
         _warn_once("box", "filter='box' has zero derivative inside its support, so interior gradients miss the "
                    "motion of samples across pixel borders (silhouettes, sub-pixel motion); use filter='gaussian' "
                    "or 'tent' for gradients.")
-    img, ids, _ = _op.apply(config, seed, keep, r.inputs())
+    img, ids, _ = _op.apply(config, seed, keep, r.inputs(), kept=r.kept)
     if keep and not torch.compiler.is_compiling() and not _is_transformed(img):
         _warn_if_nothing_visible(img, r, config)
     out = _split(img, ids, config, r.batched, views, r.device)
@@ -175,13 +188,15 @@ def _numpy(x):
 def _warn_if_nothing_visible(img, r, config):
     if "nothing" in _warned:  # it warns once: after that the check is work for nothing
         return
-    # numpy on the image (see _op._forward_impl): no image-sized torch op, no OpenMP workers left spinning
-    flat = _numpy(img)
-    if "rgb" in config.outputs:  # the background rounded to the image's dtype, as its misses are
-        bg = _numpy(r.tensors[8].cpu().to(img.dtype)).reshape(-1, 1, 1, 1, 3)
-        same = bool((flat[..., :3] == bg).all())
-    else:
-        same = not flat.any()
+    same = _op.background_only(img)  # the kernel's summary of this image, when it has one
+    if same is None:
+        # numpy on the image (see _op._forward_impl): no image-sized torch op, no OpenMP workers left spinning
+        flat = _numpy(img)
+        if "rgb" in config.outputs:  # the background rounded to the image's dtype, as its misses are
+            bg = _numpy(r.tensors[8].cpu().to(img.dtype)).reshape(-1, 1, 1, 1, 3)
+            same = bool((flat[..., :3] == bg).all())
+        else:
+            same = not flat.any()
     if same:
         # equal rgb cannot tell a mesh out of view from a visible one as dark as the background
         _warn_once("nothing", "render: every pixel equals the background, so the gradient is likely zero: no mesh "

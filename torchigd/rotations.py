@@ -69,24 +69,27 @@ def matrix_to_axis_angle(R: torch.Tensor) -> torch.Tensor:
 
 # ---- the render's own rotations: one autograd node instead of some thirty -----------------------------
 
-def _rodrigues_kernel(w):
-    """R (..., 3, 3) and dR/dw (..., 3, 3, 3) of a CPU float64 tensor w (..., 3), by the C++
-    kernel (csrc/rotation.h: the coefficients and series of axis_angle_to_matrix)."""
+def _rodrigues_kernel(w, shape):
+    """R (*shape[:-1], 3, 3) and dR/dw (..., 3, 3, 3) of a CPU tensor w reshaped to `shape` (..., 3), by
+    the C++ kernel (csrc/rotation.h: the coefficients and series of axis_angle_to_matrix) in float64."""
     from . import _tracer
 
-    R, J = _tracer.rodrigues(w.detach().numpy())
-    shape = w.shape[:-1]
-    return torch.from_numpy(R).reshape(shape + (3, 3)), torch.from_numpy(J).reshape(shape + (3, 3, 3))
+    R, J = _tracer.rodrigues(w.detach().numpy())  # float32 is widened exactly by the binding (forcecast)
+    lead = tuple(shape[:-1])
+    return torch.from_numpy(R).reshape(lead + (3, 3)), torch.from_numpy(J).reshape(lead + (3, 3, 3))
 
 
 class _Rodrigues(torch.autograd.Function):
-    """axis_angle_to_matrix on a CPU float64 tensor as one autograd node: the Jacobian comes
-    with R, and the backward is one contraction (create_graph differentiates the torch
-    formula instead, so that second derivatives stay exact)."""
+    """axis_angle_to_matrix on a CPU float tensor, reshaped to `shape` and computed in float64, as one
+    autograd node (the cast and the reshape included): the Jacobian comes with R, and the backward
+    is one contraction (create_graph differentiates the torch formula instead, so that second
+    derivatives stay exact)."""
 
     @staticmethod
-    def forward(ctx, w):
-        R, J = _rodrigues_kernel(w)
+    def forward(ctx, w, shape=None):
+        shape = tuple(w.shape) if shape is None else tuple(shape)
+        R, J = _rodrigues_kernel(w, shape)
+        ctx.shape = shape
         ctx.save_for_backward(w, J)
         ctx.save_for_forward(J)
         return R
@@ -96,23 +99,35 @@ class _Rodrigues(torch.autograd.Function):
         w, J = ctx.saved_tensors
         if torch.is_grad_enabled():
             with torch.enable_grad():
-                (g,) = torch.autograd.grad(axis_angle_to_matrix(w), w, grad_R, create_graph=True)
-            return g
-        return (J * grad_R[..., None]).sum((-3, -2))
+                (g,) = torch.autograd.grad(axis_angle_to_matrix(w.to(torch.float64).reshape(ctx.shape)), w, grad_R,
+                                           create_graph=True)
+            return g, None
+        return (J * grad_R[..., None]).sum((-3, -2)).reshape(w.shape).to(w.dtype), None
 
     @staticmethod
-    def jvp(ctx, dw):
+    def jvp(ctx, dw, _shape=None):
         J = ctx.saved_tensors[-1]  # what save_for_forward kept
-        return (J * dw[..., None, None, :]).sum(-1)
+        return (J * dw.to(torch.float64).reshape(ctx.shape)[..., None, None, :]).sum(-1)
 
 
-def rotation_matrices(w: torch.Tensor) -> torch.Tensor:
-    """axis_angle_to_matrix for the render's params: the same values, in one autograd node when w
-    is a plain CPU float64 tensor in eager mode (the torch formula under torch.compile and torch.func)."""
+def _in_transform() -> bool:
+    """Whether a torch.func transform is running (a tensor it has not wrapped can still have no storage then)."""
+    try:
+        return torch._C._functorch.peek_interpreter_stack() is not None
+    except AttributeError:  # pragma: no cover
+        return False
+
+
+def rotation_matrices(w: torch.Tensor, shape=None) -> torch.Tensor:
+    """axis_angle_to_matrix for the render's params: float64 matrices of w reshaped to `shape`
+    (default: its own), the same values, in one autograd node when w is a plain CPU float tensor
+    in eager mode (cast and reshape included; the torch formula under torch.compile and torch.func)."""
     from .params import _forward_ad_active, _is_transformed
 
-    if torch.compiler.is_compiling() or _is_transformed(w) or w.device.type != "cpu" or w.dtype != torch.float64:
-        return axis_angle_to_matrix(w)
+    shape = tuple(w.shape) if shape is None else tuple(shape)
+    if torch.compiler.is_compiling() or _is_transformed(w) or _in_transform() or w.device.type != "cpu" or \
+            w.dtype not in (torch.float64, torch.float32):
+        return axis_angle_to_matrix(w.to(device="cpu", dtype=torch.float64).reshape(shape))
     if not w.requires_grad and not _forward_ad_active():
-        return _rodrigues_kernel(w)[0]
-    return _Rodrigues.apply(w)
+        return _rodrigues_kernel(w, shape)[0]
+    return _Rodrigues.apply(w, shape)
