@@ -208,7 +208,9 @@ class _Call:
 
         # the kernels only ever see plain tensors at first order; a tensor still wrapped by
         # torch.func here means a transform over a derivative (jacrev of jacrev, hessian)
-        if any(_wrapped(x) for x in list(tensors) + list(textures) + list(vcolors)):
+        # (no transform active: no tensor can be wrapped, Function.apply unwraps dead wrappers)
+        if torch._C._are_functorch_transforms_active() and \
+                any(_wrapped(x) for x in list(tensors) + list(textures) + list(vcolors)):
             _no_second_order()
         self.config = config
         self.seed = seed
@@ -445,7 +447,9 @@ def _as_f64_numpy(t: Tensor) -> np.ndarray:
     return np.ascontiguousarray(t.to(F64).numpy())
 
 
-def _backward_impl(call: _Call, grad: Tensor, token: int, release: bool = True):
+def _backward_impl(call: _Call, grad: Tensor, token: int, release: bool = True, wanted_only: bool = False):
+    """The gradient of each input (TENSORS, textures, vertex colours); `wanted_only`: None for the inputs
+    call.needs does not want (the eager backward, which returns None for them anyway), not a tensor."""
     g = _as_f64_numpy(grad)
     if not np.all(np.isfinite(g)):
         raise ValueError("grad_output: the gradient flowing into render contains NaN or Inf")
@@ -467,12 +471,15 @@ def _backward_impl(call: _Call, grad: Tensor, token: int, release: bool = True):
         k = next(k for k in wanted if not np.abs(grads[k]).max() <= limit)
         raise ValueError(f"{SOURCE[k]}: its gradient (largest |value| {float(np.abs(grads[k]).max()):.3g}) overflows "
                          f"{call.config.out_dtype}; use float64 params or a smaller loss scale")
-    out = [torch.from_numpy(grads[k]) for k in TENSORS]
+    want = [True] * (len(TENSORS) + 2 * len(call.meshes)) if call.needs is None or not wanted_only else call.needs
+    out = [torch.from_numpy(grads[k]) if w else None for k, w in zip(TENSORS, want)]
     for kind, arrays in enumerate((call.textures, call.vcolors)):
         for m, mesh in enumerate(call.meshes):
             a = agrads[m][kind]
             ref = arrays[m]
-            if a is None or ref is None:
+            if not want[len(out)]:
+                out.append(None)
+            elif a is None or ref is None:
                 out.append(torch.zeros(0, dtype=F64) if ref is None else torch.zeros_like(ref))
             else:
                 out.append(torch.from_numpy(a).reshape(ref.shape))
@@ -710,7 +717,7 @@ class Estimator(torch.autograd.Function):
             # the saved tensors are the forward's (their access above checked they were not modified since)
             call = ctx.call.with_needs(needs) if ctx.call is not None else \
                 _Call(config, ctx.seed, tensors[:n], tensors[n:n + M], tensors[n + M:], needs=needs, check=False)
-            grads = _backward_impl(call, grad_image, int(token))
+            grads = _backward_impl(call, grad_image, int(token), wanted_only=True)
         grads = [g.to(t.dtype) if need else None for g, t, need in zip(grads, tensors, needs)]
         return (None, None, None, *_guard(grads, tensors))
 
