@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 import torchigd
-from common import HERE, scaled_bunny_scene, spot_scene
+from common import HERE, fandisk_scene, scaled_bunny_scene, spot_scene
 
 ROOT = os.path.dirname(HERE)
 
@@ -62,8 +62,11 @@ def build_base(rev: str, scratch: str) -> str:
 
 
 def scene(pkg, name, size):
-    """The speed benchmarks' bunny x10 or Spot (textured, smooth), built with package `pkg`."""
-    return {"bunny": scaled_bunny_scene, "spot": spot_scene}[name](size, lib=pkg)[:3]
+    """The speed benchmarks' bunny x10, Spot (textured, smooth) or fandisk, built with package `pkg`."""
+    made = {"bunny": scaled_bunny_scene, "spot": spot_scene, "fandisk": fandisk_scene}[name](size, lib=pkg)
+    if made is None:
+        raise SystemExit(f"{name}: not available")
+    return made[:3]
 
 
 def render_and_grad(pkg, mesh, cam, lights, terms, spp=16, dtype=torch.float32, threads=None):
@@ -126,7 +129,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--base", required=True, help="the commit to compare against (e.g. HEAD~1)")
     ap.add_argument("--sizes", default="64,256")
-    ap.add_argument("--meshes", default="bunny,spot")
+    ap.add_argument("--meshes", default="bunny,spot", help="some of bunny, spot, fandisk")
     ap.add_argument("--reps", type=int, default=20)
     ap.add_argument("--spp", type=int, default=16, help="samples per pixel of the timed runs")
     ap.add_argument("--threads", type=int, default=None,

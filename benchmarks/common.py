@@ -72,10 +72,12 @@ def spot_scene(size=256, texture=True, smooth=True, lib=None):
     return mesh, cam, lights, desc
 
 
-def fandisk_mesh():
+def fandisk_mesh(lib=None):
     """The fandisk CAD part (Hoppe et al. 1994), fetched once from alecjacobson/common-3d-test-models
-    into benchmarks/data (not redistributed here); None when it cannot be fetched."""
+    into benchmarks/data (not redistributed here); None when it cannot be fetched. `lib` as in framed_scene."""
     import torchigd
+
+    torchigd = lib or torchigd
 
     if not os.path.exists(FANDISK):
         try:
@@ -89,11 +91,12 @@ def fandisk_mesh():
     return torchigd.Mesh.load(FANDISK, albedo=(0.7, 0.72, 0.75))
 
 
-def fandisk_scene(size=256):
-    mesh = fandisk_mesh()
+def fandisk_scene(size=256, lib=None):
+    mesh = fandisk_mesh(lib)
     if mesh is None:
         return None
-    cam, lights, desc = framed_scene(mesh, size, direction=(1.0, 0.6, 0.8), light_direction=(1.5, 2.0, 1.0))
+    cam, lights, desc = framed_scene(mesh, size, direction=(1.0, 0.6, 0.8), light_direction=(1.5, 2.0, 1.0),
+                                     lib=lib)
     return mesh, cam, lights, desc
 
 
