@@ -86,6 +86,7 @@ template <class T>
 ImageSummary summarize(const T* img, const Settings& s, const std::vector<ParamSet>& p) {
     ImageSummary out;
     const int C = s.channels.count;
+    const bool rgb = s.channels.rgb == 0;  // rgb is the first output when there is one
     const size_t per = static_cast<size_t>(p[0].num_views) * s.height * s.width;
     for (size_t b = 0; b < p.size(); ++b) {
         const T bg[3] = {static_cast<T>(p[b].background[0]), static_cast<T>(p[b].background[1]),
@@ -94,8 +95,8 @@ ImageSummary summarize(const T* img, const Settings& s, const std::vector<ParamS
         for (size_t i = 0; i < per; ++i, x += C) {
             for (int c = 0; c < C; ++c) {
                 out.finite &= std::isfinite(x[c]);
-                const bool rgb = s.channels.rgb == 0 && c < 3;
-                out.background_only &= rgb ? x[c] == bg[c] : (s.channels.rgb == 0 || x[c] == T(0));
+                if (!rgb) out.background_only &= x[c] == T(0);
+                else if (c < 3) out.background_only &= x[c] == bg[c];
             }
         }
     }

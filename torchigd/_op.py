@@ -29,7 +29,7 @@ import torch
 from torch import Tensor
 
 from . import _checks
-from .params import _forward_ad_active
+from .params import _forward_ad_active, _transform_active
 from .params import _is_transformed as _wrapped  # a tensor wrapped by torch.func
 
 F64 = torch.float64
@@ -209,8 +209,7 @@ class _Call:
         # the kernels only ever see plain tensors at first order; a tensor still wrapped by
         # torch.func here means a transform over a derivative (jacrev of jacrev, hessian)
         # (no transform active: no tensor can be wrapped, Function.apply unwraps dead wrappers)
-        if torch._C._are_functorch_transforms_active() and \
-                any(_wrapped(x) for x in list(tensors) + list(textures) + list(vcolors)):
+        if _transform_active() and any(_wrapped(x) for x in list(tensors) + list(textures) + list(vcolors)):
             _no_second_order()
         self.config = config
         self.seed = seed
@@ -424,13 +423,12 @@ def _eager_forward(config: Config, seed: int, keep: bool, inputs, kept=None):
     from .scene import mesh_by_uid
 
     made = kept.get("call")
-    if made is None:  # the converted tensors only: a _Call holds its meshes, which must not outlive their user
+    if made is None:
         call = _eager_call(config, seed, inputs)
-        kept["call"] = {k: call.__dict__[k] for k in ("values", "textures", "vcolors", "_arrays")}
+        # no meshes, nor Looks of their arrays: what is kept must not outlive the user's meshes
+        kept["call"] = call._replaced(meshes=None, _looks={})
     else:
-        call = _Call.__new__(_Call)
-        call.__dict__.update(made, config=config, seed=seed, needs=None, moving=None,
-                             meshes=[mesh_by_uid(u) for u in config.mesh_ids])
+        call = made._replaced(config=config, seed=seed, meshes=[mesh_by_uid(u) for u in config.mesh_ids], _looks={})
     return _forward_impl(call, keep)
 
 

@@ -95,6 +95,15 @@ def _is_transformed(x) -> bool:
         return False
 
 
+def _transform_active() -> bool:
+    """Whether a torch.func transform is running (torch.autograd.Function.apply asks the same; with none,
+    it unwraps dead wrappers, and a tensor no transform wrapped can still have no storage under one)."""
+    try:
+        return torch._C._are_functorch_transforms_active()
+    except AttributeError:  # pragma: no cover
+        return False
+
+
 def _forward_ad_active() -> bool:
     """Whether an eager forward-mode AD level (torch.autograd.forward_ad.dual_level) is open."""
     return getattr(fwAD, "_current_level", -1) >= 0
@@ -379,8 +388,7 @@ def _signature(params, meshes, lights, cameras, background):
         return None
     entries = []
     for k, v in params.items():
-        if k not in KEYS or k in APPEARANCE_KEYS or not isinstance(v, torch.Tensor) or not v.is_floating_point() \
-                or v.is_complex():
+        if k not in KEYS or k in APPEARANCE_KEYS or not isinstance(v, torch.Tensor) or not v.is_floating_point():
             return None
         entries.append((k, tuple(v.shape), v.dtype, v.device))
     return (len(meshes), len(cameras), tuple(l.kind for l in lights), tuple(entries), background,

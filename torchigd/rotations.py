@@ -110,22 +110,14 @@ class _Rodrigues(torch.autograd.Function):
         return (J * dw.to(torch.float64).reshape(ctx.shape)[..., None, None, :]).sum(-1)
 
 
-def _in_transform() -> bool:
-    """Whether a torch.func transform is running (a tensor it has not wrapped can still have no storage then)."""
-    try:
-        return torch._C._functorch.peek_interpreter_stack() is not None
-    except AttributeError:  # pragma: no cover
-        return False
-
-
 def rotation_matrices(w: torch.Tensor, shape=None) -> torch.Tensor:
     """axis_angle_to_matrix for the render's params: float64 matrices of w reshaped to `shape`
     (default: its own), the same values, in one autograd node when w is a plain CPU float tensor
     in eager mode (cast and reshape included; the torch formula under torch.compile and torch.func)."""
-    from .params import _forward_ad_active, _is_transformed
+    from .params import _forward_ad_active, _is_transformed, _transform_active
 
     shape = tuple(w.shape) if shape is None else tuple(shape)
-    if torch.compiler.is_compiling() or _is_transformed(w) or _in_transform() or w.device.type != "cpu" or \
+    if torch.compiler.is_compiling() or _is_transformed(w) or _transform_active() or w.device.type != "cpu" or \
             w.dtype not in (torch.float64, torch.float32):
         return axis_angle_to_matrix(w.to(device="cpu", dtype=torch.float64).reshape(shape))
     if not w.requires_grad and not _forward_ad_active():
