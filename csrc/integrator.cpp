@@ -197,7 +197,7 @@ int Integrator::num_tasks() const {
 
 size_t Integrator::max_hit_bytes() const {
     const size_t per_task = static_cast<size_t>(band_rows_) * (s_.width + 2 * band_px_) * s_.spp;
-    return static_cast<size_t>(num_tasks()) * ((per_task + kHitBlock - 1) / kHitBlock) * kHitBlock * sizeof(HitRecord);
+    return static_cast<size_t>(num_tasks()) * ((per_task + kHitBlock - 1) / kHitBlock) * kHitBlock * sizeof(KeptHit);
 }
 
 size_t Integrator::image_values() const {
@@ -390,13 +390,13 @@ void Integrator::for_each_packet(int band, PacketFn&& fn) const {
 template <class Consume>
 void Integrator::task_hits(int k, const SampleCache* cache, Consume&& consume) const {
     if (cache && cache->has(k)) {
-        if (!look_.any_textured()) return cache->band(k).for_each(consume);
+        if (!look_.any_textured()) return cache->band(k).for_each(meshes_, consume);
         // kept hits: start loading the texels of the hit a few records ahead (see prefetch_texels)
         cache->band(k).for_each_ahead(
-            kPrefetchAhead,
-            [&](const HitRecord& r) {
-                const MeshLook& look = look_.of(r.mesh);
-                if (look.textured()) prefetch_texels(look, r.face, r.b1, r.b2);
+            meshes_, kPrefetchAhead,
+            [&](const KeptHit& h) {
+                const MeshLook& look = look_.of(h.mesh());
+                if (look.textured()) prefetch_texels(look, h.face, h.b1, h.b2);
             },
             consume);
     } else {
@@ -472,14 +472,14 @@ void Integrator::image(const Poll& poll, SampleCache* keep, ImageOut out) const 
                 t,
                 [&](const HitRecord& r, double u, double v, const Traced* traced) {
                     if (keeping && hits.needs_block()) {
-                        if (HitRecord* block = keep->take_block()) {
+                        if (KeptHit* block = keep->take_block()) {
                             hits.add_block(block);
                         } else {  // budget spent: this band will be re-traced
                             keep->give_back(hits);
                             keeping = false;
                         }
                     }
-                    if (keeping) hits.push_back(r);
+                    if (keeping) hits.push_back(r, *meshes_[r.mesh]);
                     if (out.ids) note_id(t, u, v, r.mesh, static_cast<int32_t>(r.face));
                     splat_primal(evaluate_sample(r, c, true, false, traced), c, w, tiles, strip);
                 },

@@ -10,13 +10,15 @@ import torch
 
 import torchigd
 import torchigd.rendering as rendering
+from torchigd import _op
 
 SCRIPT = textwrap.dedent("""
     import resource, sys, torch, trimesh, torchigd
+    torchigd._op.SAMPLE_CACHE_MB = float(sys.argv[3])
     s = trimesh.creation.icosphere(subdivisions=4)
     mesh = torchigd.Mesh(s.vertices, s.faces)
     cam = torchigd.Camera.look_at(eye=(0, 0, 4), target=(0, 0, 0), fov=40, width=96, height=96)
-    t = torch.zeros(int(sys.argv[2]), 1, 3, requires_grad=True) if len(sys.argv) > 2 else torch.zeros(3, requires_grad=True)
+    t = torch.zeros(int(sys.argv[2]), 1, 3, requires_grad=True) if int(sys.argv[2]) else torch.zeros(3, requires_grad=True)
     img = torchigd.render(mesh, cam, {"translation": t}, lights=[torchigd.PointLight((2, 3, 4), 30.0)],
                           spp=int(sys.argv[1]))
     img.sum().backward()
@@ -24,21 +26,25 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
-def _peak_mb(spp, batch=None):
-    args = [str(spp)] + ([str(batch)] if batch else [])
+def _peak_mb(spp, batch=0, budget_mb=rendering.SAMPLE_CACHE_MB):
+    args = [str(spp), str(batch), str(budget_mb)]
     out = subprocess.run([sys.executable, "-c", SCRIPT, *args], capture_output=True, text=True, check=True)
     return float(out.stdout.strip().splitlines()[-1])
 
 
+# The sphere covers 39 % of its 96^2 image: its kept hits (24 bytes each) take ~85 MB a 1,000 spp,
+# so a 32 MB budget is full from 1,024 spp on, and 4,096 spp would keep ~340 MB without one.
+BUDGET_MB = 32
+
+
 def test_peak_memory_bounded_whatever_the_spp():
-    low, high, higher = _peak_mb(4), _peak_mb(1024), _peak_mb(4096)
-    # at 4096 spp the sphere's hits would take ~1 GB as records; 1024 spp already fills the cache budget
-    assert high - low < rendering.SAMPLE_CACHE_MB + 40, (low, high)
+    low, high, higher = (_peak_mb(spp, budget_mb=BUDGET_MB) for spp in (4, 1024, 4096))
+    assert high - low < BUDGET_MB + 40, (low, high)
     assert abs(higher - high) < 40, (high, higher)
 
 
 def test_batch_shares_the_cache_budget():
-    single, batch = _peak_mb(1024), _peak_mb(1024, batch=4)
+    single, batch = _peak_mb(1024, budget_mb=BUDGET_MB), _peak_mb(1024, batch=4, budget_mb=BUDGET_MB)
     # four elements, each of which alone would fill the budget: they split it
     assert batch - single < 40, (single, batch)
 
@@ -57,21 +63,34 @@ def _textured_smooth_sphere():
     return torchigd.Mesh(s.vertices, s.faces, uv=corner, texture=tex, smooth=True)
 
 
-@pytest.mark.parametrize("textured", [False, True])
-def test_cached_and_retraced_backward_agree_bit_for_bit(sphere, kernel_constant, textured):
+@pytest.mark.parametrize("scene", ["flat", "textured", "two meshes, one wound inside out"])
+def test_cached_and_retraced_backward_agree_bit_for_bit(sphere, kernel_constant, scene):
     # textured + smooth: the kept hits' uv, texel taps and shading normals are recomputed by the
-    # backward, and must come out the same whether a band was kept or traced again
-    mesh = _textured_smooth_sphere() if textured else sphere
+    # backward, and must come out the same whether a band was kept or traced again. A kept hit
+    # stores its mesh and the sign of its face's normal, not the point and normal themselves:
+    # the second mesh, wound the other way, is seen through normals the trace turned around.
+    if scene == "flat":
+        meshes = sphere
+    elif scene == "textured":
+        meshes = _textured_smooth_sphere()
+    else:
+        v, f = np.asarray(sphere.vertices), np.asarray(sphere.faces)
+        meshes = [torchigd.Mesh(v * 0.5 + [-0.6, 0, 0], f), torchigd.Mesh(v * 0.5 + [0.6, 0, 0], f[:, ::-1])]
     cam = torchigd.Camera.look_at(eye=(0, 0, 4), target=(0, 0, 0), fov=40, width=40, height=40)
     lights = [torchigd.PointLight((2, 3, 4), 30.0)]
-    grads = []
-    for budget_mb in (0, 0.05, 1024):  # nothing kept, some bands kept, all kept
+    n = 1 if scene != "two meshes, one wound inside out" else 2
+    grads, kept = [], []
+    for budget_mb in (0, 0.05, 1024):  # nothing kept, some bands kept (2 blocks of hits), all kept
         kernel_constant("SAMPLE_CACHE_MB", budget_mb)
-        t = torch.zeros(3, dtype=torch.float64, requires_grad=True)
-        w = torch.zeros(3, dtype=torch.float64, requires_grad=True)
-        img = torchigd.render(mesh, cam, {"translation": t, "rotation": w}, lights=lights, spp=8)
+        t = torch.zeros(n, 3, dtype=torch.float64, requires_grad=True)
+        w = torch.zeros(n, 3, dtype=torch.float64, requires_grad=True)
+        before = _op.cached_bytes()
+        img = torchigd.render(meshes, cam, {"translation": t, "rotation": w}, lights=lights, spp=8)
+        kept.append(_op.cached_bytes() - before)
         (img * img).sum().backward()
         grads.append(torch.cat([t.grad, w.grad]))
+    assert kept[0] == 0 < kept[1] < kept[2], kept
+    assert grads[0].abs().min() > 0, grads[0]  # every mesh moves the image
     assert torch.equal(grads[0], grads[1]) and torch.equal(grads[0], grads[2]), grads
 
 
