@@ -36,10 +36,11 @@ inline void add_outer_to(std::vector<double>& R, int m, const Vec3& a, const Vec
 
 // Reverse mode: out += the gradients of a scalar s whose derivatives with
 // respect to the point are ds_dxw (world frame) and ds_dxc (camera frame of
-// view v), and with respect to its normal ds_dnw and ds_dnc.
+// view v), and with respect to its normal ds_dnw and ds_dnc. `camera` false:
+// the camera's own gradients are not wanted (Settings::scene_grad) and left alone.
 inline void add_motion_gradient(const ParamSet& p, int view, int m, const Vec3& y, const Vec3& n_rest, const Vec3& xw,
                                 const Vec3& nw, Vec3 ds_dxw, Vec3 ds_dnw, const Vec3& ds_dxc, const Vec3& ds_dnc,
-                                ParamSet& out) {
+                                ParamSet& out, bool camera = true) {
     const Mat3 Rc = p.camera_R(view);
     const Vec3 cam_dx = mul(Rc, ds_dxc);
     ds_dxw += cam_dx;
@@ -47,6 +48,7 @@ inline void add_motion_gradient(const ParamSet& p, int view, int m, const Vec3& 
     for (int i = 0; i < 3; ++i) out.t[3 * m + i] += ds_dxw[i];
     add_outer_to(out.R, m, ds_dxw, y);
     add_outer_to(out.R, m, ds_dnw, n_rest);
+    if (!camera) return;
     const Vec3 rel = xw - p.camera_t(view);
     for (int i = 0; i < 3; ++i) {
         out.cam_t[3 * view + i] -= cam_dx[i];

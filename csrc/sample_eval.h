@@ -225,7 +225,10 @@ inline void accumulate_gradient(const SampleEval& e, const HitRecord& r, const S
         ds_du += k * g.Gu[ch] * vmb;
         ds_dv += k * g.Gv[ch] * vmb;
     }
-    if (chn.rgb == 0)
+    // the scene's own gradients (camera, lights, background) only where wanted: in a pose fit
+    // they are a third of the sums a sample adds to
+    const bool scene = s.scene_grad;
+    if (chn.rgb == 0 && scene)
         for (int ch = 0; ch < 3; ++ch) out.background[ch] -= A[ch];  // the image is b + sum W (L - b)
     if (total == 0 && ds_du == 0 && ds_dv == 0) {
         bool any = false;
@@ -239,11 +242,13 @@ inline void accumulate_gradient(const SampleEval& e, const HitRecord& r, const S
     ds_dxc += total * pr.dlogJ_dx;
     const Vec3 ds_dnc = total * pr.dlogJ_dn;
     // intrinsics: u = fx x/z + cx, v = fy y/z + cy, J_A ~ fx fy
-    const double iz = 1.0 / e.xc.z;
-    out.intr[4 * v + 0] += ds_du * e.xc.x * iz + total / c.intr.fx;
-    out.intr[4 * v + 1] += ds_dv * e.xc.y * iz + total / c.intr.fy;
-    out.intr[4 * v + 2] += ds_du;
-    out.intr[4 * v + 3] += ds_dv;
+    if (scene) {
+        const double iz = 1.0 / e.xc.z;
+        out.intr[4 * v + 0] += ds_du * e.xc.x * iz + total / c.intr.fx;
+        out.intr[4 * v + 1] += ds_dv * e.xc.y * iz + total / c.intr.fy;
+        out.intr[4 * v + 2] += ds_du;
+        out.intr[4 * v + 3] += ds_dv;
+    }
     Vec3 ds_dxw, ds_dns;
     if (chn.depth >= 0) ds_dxc.z += A[chn.depth];
     if (chn.normal >= 0) ds_dns += Vec3{A[chn.normal], A[chn.normal + 1], A[chn.normal + 2]};
@@ -256,12 +261,11 @@ inline void accumulate_gradient(const SampleEval& e, const HitRecord& r, const S
             const LightTerm lt = light_term(e, c, m, l);
             if (lt.g == 0) continue;
             double kl = 0;
-            for (int ch = 0; ch < 3; ++ch) {
-                kl += A[ch] * rho[ch] * c.p.light_I[3 * l + ch];
-                out.light_I[3 * l + ch] += A[ch] * rho[ch] * lt.g;
-            }
+            for (int ch = 0; ch < 3; ++ch) kl += A[ch] * rho[ch] * c.p.light_I[3 * l + ch];
             ds_dxw += kl * lt.dg_dx;
             ds_dns += kl * lt.dg_dn;
+            if (!scene) continue;
+            for (int ch = 0; ch < 3; ++ch) out.light_I[3 * l + ch] += A[ch] * rho[ch] * lt.g;
             for (int i = 0; i < 3; ++i) out.light_vec[3 * l + i] += kl * lt.dg_dvec[i];
         }
         for (int ch = 0; ch < 3; ++ch) out.albedo[3 * m + ch] += A[ch] * e.base[ch] * e.S[ch];
@@ -282,7 +286,7 @@ inline void accumulate_gradient(const SampleEval& e, const HitRecord& r, const S
             }
         }
     }
-    add_motion_gradient(c.p, v, m, e.y, r.n_rest, e.xw, e.nw, ds_dxw, Vec3{}, ds_dxc, ds_dnc, out);
+    add_motion_gradient(c.p, v, m, e.y, r.n_rest, e.xw, e.nw, ds_dxw, Vec3{}, ds_dxc, ds_dnc, out, scene);
     add_outer_to(out.R, m, ds_dns, e.ns_rest);  // the shading normal turns with the mesh
 }
 

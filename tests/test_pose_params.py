@@ -234,3 +234,27 @@ def test_render_rotations_cast_and_reshape_inside_their_one_node():
     torch.testing.assert_close(g1, g0.float(), rtol=1e-6, atol=1e-7)
     x = torch.tensor([0.3, -0.2, 0.1], dtype=F64, requires_grad=True)
     assert gradcheck(lambda v: _Rodrigues.apply(v, (1, 3)), (x,), check_forward_ad=True)
+
+
+@pytest.mark.parametrize("scene_key", ["camera_translation", "light_position", "light_intensity"])
+def test_pose_gradients_are_the_same_whether_or_not_the_scene_is_differentiated(ellipsoid, scene_key):
+    """A pose fit's backward leaves out the camera's, the lights' and the background's sums
+    (Settings.scene_grad); the mesh's own gradients must come out the same, bit for bit, as in a
+    backward that also makes the scene's (two lights: each light's term feeds the pose)."""
+    cam, lights = _view(24)
+    grads = []
+    for with_scene in (False, True):
+        t = PARAMS["translation"].clone().requires_grad_(True)
+        w = PARAMS["rotation"].clone().requires_grad_(True)
+        params = {"translation": t, "rotation": w}
+        if with_scene:  # the scene's own values: the same image, now differentiable in them too
+            own = {"camera_translation": torch.zeros(3, dtype=F64),
+                   "light_position": torch.tensor([list(lt.position) for lt in lights], dtype=F64),
+                   "light_intensity": torch.tensor([list(lt.intensity) for lt in lights], dtype=F64)}
+            extra = own[scene_key].requires_grad_(True)
+            params[scene_key] = extra
+        img = torchigd.render(ellipsoid, cam, params, lights=lights, spp=4, seed=5, terms="interior")
+        (img * smooth_weight(24, 24)).sum().backward()
+        grads.append(torch.cat([t.grad, w.grad]))
+    assert grads[0].abs().min() > 0 and extra.grad.abs().sum() > 0
+    assert torch.equal(grads[0], grads[1]), grads
