@@ -66,6 +66,17 @@ def kernel_constant(monkeypatch):
 
 
 @pytest.fixture
+def no_pending_hits():
+    """Drops the hits kept by earlier tests' renders that were never differentiated: a test that
+    counts kept bytes would otherwise see its own render evict them (_op._keep)."""
+    from torchigd import _op
+
+    with _op._lock:
+        _op._caches.clear()
+        _op._cached[0] = 0
+
+
+@pytest.fixture
 def ctrl_c():
     """Ctrl-C delivered as KeyboardInterrupt during the test, even when pytest was started in the
     background of a non-interactive shell (which starts it with SIGINT ignored, so that

@@ -64,7 +64,7 @@ def _textured_smooth_sphere():
 
 
 @pytest.mark.parametrize("scene", ["flat", "textured", "two meshes, one wound inside out"])
-def test_cached_and_retraced_backward_agree_bit_for_bit(sphere, kernel_constant, scene):
+def test_cached_and_retraced_backward_agree_bit_for_bit(sphere, kernel_constant, no_pending_hits, scene):
     # textured + smooth: the kept hits' uv, texel taps and shading normals are recomputed by the
     # backward, and must come out the same whether a band was kept or traced again. A kept hit
     # stores its mesh and the sign of its face's normal, not the point and normal themselves:

@@ -24,11 +24,8 @@ def _scene(size=16):
 
 # ---- 1. kept hits are freed by the backward, and bounded in total -------------------------------------
 
-def test_the_backward_frees_the_kept_hits_and_pending_ones_stay_bounded():
+def test_the_backward_frees_the_kept_hits_and_pending_ones_stay_bounded(no_pending_hits):
     mesh, cam, lights = _scene(32)
-    with _op._lock:  # earlier tests' renders never differentiated may fill the budget: its eviction would hide ours
-        _op._caches.clear()
-        _op._cached[0] = 0
     base = _op.cached_bytes()
     t = torch.zeros(3, requires_grad=True)
     img = torchigd.render(mesh, cam, {"translation": t}, lights=lights, spp=64)
