@@ -8,7 +8,6 @@
 #include <cstdlib>
 #include <memory>
 #include <mutex>
-#include <new>
 #include <utility>
 #include <vector>
 
@@ -42,7 +41,7 @@ struct KeptHit {
         const Vec3 n = mesh.unit_normal(face);
         r.n_rest = mesh_flip & 1u ? -n : n;
         r.visible = visible;
-        r.mesh = mesh_flip >> 1;
+        r.mesh = this->mesh();
         r.face = face;
         r.b1 = b1;
         r.b2 = b2;

@@ -70,15 +70,15 @@ def test_cached_and_retraced_backward_agree_bit_for_bit(sphere, kernel_constant,
     # stores its mesh and the sign of its face's normal, not the point and normal themselves:
     # the second mesh, wound the other way, is seen through normals the trace turned around.
     if scene == "flat":
-        meshes = sphere
+        meshes = [sphere]
     elif scene == "textured":
-        meshes = _textured_smooth_sphere()
+        meshes = [_textured_smooth_sphere()]
     else:
         v, f = np.asarray(sphere.vertices), np.asarray(sphere.faces)
         meshes = [torchigd.Mesh(v * 0.5 + [-0.6, 0, 0], f), torchigd.Mesh(v * 0.5 + [0.6, 0, 0], f[:, ::-1])]
     cam = torchigd.Camera.look_at(eye=(0, 0, 4), target=(0, 0, 0), fov=40, width=40, height=40)
     lights = [torchigd.PointLight((2, 3, 4), 30.0)]
-    n = 1 if scene != "two meshes, one wound inside out" else 2
+    n = len(meshes)
     grads, kept = [], []
     for budget_mb in (0, 0.05, 1024):  # nothing kept, some bands kept (2 blocks of hits), all kept
         kernel_constant("SAMPLE_CACHE_MB", budget_mb)
