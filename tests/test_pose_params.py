@@ -236,6 +236,35 @@ def test_render_rotations_cast_and_reshape_inside_their_one_node():
     assert gradcheck(lambda v: _Rodrigues.apply(v, (1, 3)), (x,), check_forward_ad=True)
 
 
+@pytest.mark.parametrize("dtype,shape", [(torch.float32, (3,)), (F64, (1, 3)), (F64, (2, 1, 3))])
+def test_render_takes_the_users_poses_as_they_are_in_one_node(ellipsoid, monkeypatch, dtype, shape):
+    """In eager reverse mode the render's node takes the user's translation and rotation themselves
+    (their cast, reshape and Rodrigues map inside it): its inputs are the leaves, and the image and
+    gradients are bit for bit those of the chain of nodes (cast, view, _Rodrigues) it replaces."""
+    from torchigd import params as params_module
+
+    cam, lights = _view(16)
+    gen = torch.Generator().manual_seed(5)
+    t0 = (0.05 * torch.randn(shape, dtype=F64, generator=gen)).to(dtype)
+    w0 = (0.2 * torch.randn(shape, dtype=F64, generator=gen)).to(dtype)
+
+    def run():
+        t, w = t0.clone().requires_grad_(), w0.clone().requires_grad_()
+        img = torchigd.render(ellipsoid, cam, {"translation": t, "rotation": w}, lights=lights, spp=4)
+        (img * torch.linspace(0, 1, img.numel(), dtype=img.dtype).reshape(img.shape)).sum().backward()
+        return img.detach(), t.grad, w.grad, img.grad_fn
+
+    img1, gt1, gw1, fn = run()
+    assert fn.name() == "SqueezeBackward2" and fn.next_functions[0][0].name() == "EstimatorDirectBackward"
+    assert all(f.name().endswith("AccumulateGrad") for f, _ in fn.next_functions[0][0].next_functions if f is not None)
+    assert gt1.dtype == dtype and gt1.shape == shape and gw1.dtype == dtype and gw1.shape == shape
+    monkeypatch.setattr(params_module, "_takes_direct", lambda *a: False)
+    img0, gt0, gw0, fn0 = run()
+    assert fn0.next_functions[0][0].name() == "EstimatorJvpBackward"
+    assert torch.equal(img1, img0) and torch.equal(gt1, gt0) and torch.equal(gw1, gw0)
+    assert torch.count_nonzero(gt1) == gt1.numel() and torch.count_nonzero(gw1) == gw1.numel()
+
+
 @pytest.mark.parametrize("scene_key", ["camera_translation", "light_position", "light_intensity"])
 def test_pose_gradients_are_the_same_whether_or_not_the_scene_is_differentiated(ellipsoid, scene_key):
     """A pose fit's backward leaves out the camera's, the lights' and the background's sums

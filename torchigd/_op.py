@@ -670,6 +670,33 @@ def _guard(grads, anchors):
     return [None if g is None else _NoSecondOrder.apply(g, *anchors) for g in grads]
 
 
+def _setup(ctx, config, seed, tensors, output, also=()):
+    """Estimator's setup_context for the backward: what it saves (the token, the resolved inputs, then
+    `also`) and takes from the forward."""
+    ctx.config, ctx.seed = config, seed
+    ctx.call, _handed.call = getattr(_handed, "call", None), None
+    ctx.save_for_backward(output[2], *tensors, *also)
+    ctx.mark_non_differentiable(output[1], output[2])
+
+
+def _input_grads(ctx, token, tensors, grad_image, needs) -> list:
+    """Estimator's backward before _guard: the gradient of each resolved input `needs` wants (else None)."""
+    if _forward_transforms():  # forward over reverse (torch.func.hessian)
+        _no_second_order()
+    config = ctx.config
+    n, M = len(TENSORS), len(config.mesh_ids)
+    if torch.compiler.is_compiling() or any(_wrapped(x) for x in (grad_image, *tensors)):  # traced, or jacrev
+        with torch.no_grad():
+            grads = _backward_op(grad_image.contiguous(), token, tensors[:n], tensors[n:n + M], tensors[n + M:],
+                                 ctx.seed, *_encode(config), needs)
+    else:  # eager: the kernel itself, as in forward
+        # the saved tensors are the forward's (their access above checked they were not modified since)
+        call = ctx.call.with_needs(needs) if ctx.call is not None else \
+            _Call(config, ctx.seed, tensors[:n], tensors[n:n + M], tensors[n + M:], needs=needs, check=False)
+        grads = _backward_impl(call, grad_image, int(token), wanted_only=True)
+    return [g.to(t.dtype) if need else None for g, t, need in zip(grads, tensors, needs)]
+
+
 class Estimator(torch.autograd.Function):
     """The estimator R(t; t0) (METHOD.md section 3) as a differentiable
     function of the resolved scene tensors (TENSORS, then per-mesh textures
@@ -693,30 +720,13 @@ class Estimator(torch.autograd.Function):
     @staticmethod
     def setup_context(ctx, inputs, output):
         config, seed, keep, *tensors = inputs
-        ctx.config, ctx.seed = config, seed
-        ctx.call, _handed.call = getattr(_handed, "call", None), None
-        ctx.save_for_backward(output[2], *tensors)
+        _setup(ctx, config, seed, tensors, output)
         ctx.save_for_forward(output[2], *tensors)
-        ctx.mark_non_differentiable(output[1], output[2])
 
     @staticmethod
     def backward(ctx, grad_image, _ids, _token):
-        if _forward_transforms():  # forward over reverse (torch.func.hessian)
-            _no_second_order()
         token, *tensors = ctx.saved_tensors
-        config = ctx.config
-        n, M = len(TENSORS), len(config.mesh_ids)
-        needs = list(ctx.needs_input_grad[3:])
-        if torch.compiler.is_compiling() or any(_wrapped(x) for x in (grad_image, *tensors)):  # traced, or jacrev
-            with torch.no_grad():
-                grads = _backward_op(grad_image.contiguous(), token, tensors[:n], tensors[n:n + M], tensors[n + M:],
-                                     ctx.seed, *_encode(config), needs)
-        else:  # eager: the kernel itself, as in forward
-            # the saved tensors are the forward's (their access above checked they were not modified since)
-            call = ctx.call.with_needs(needs) if ctx.call is not None else \
-                _Call(config, ctx.seed, tensors[:n], tensors[n:n + M], tensors[n + M:], needs=needs, check=False)
-            grads = _backward_impl(call, grad_image, int(token), wanted_only=True)
-        grads = [g.to(t.dtype) if need else None for g, t, need in zip(grads, tensors, needs)]
+        grads = _input_grads(ctx, token, tensors, grad_image, list(ctx.needs_input_grad[3:]))
         return (None, None, None, *_guard(grads, tensors))
 
     @staticmethod
@@ -751,15 +761,63 @@ class EstimatorJvp(Estimator):
         return _guard([img], tensors)[0], None, None
 
 
+class _Direct:
+    """What EstimatorDirect's node takes besides its inputs: the resolved tensors the kernels see, and per
+    pose given directly (params.Resolved.direct) its user's shape and dtype and dR/dw (None: a translation)."""
+
+    __slots__ = ("resolved", "pullbacks")
+
+    def __init__(self, resolved, taken):
+        self.resolved = resolved
+        self.pullbacks = {i: (tuple(user.shape), user.dtype, J) for i, (user, J) in taken.items()}
+
+
+class EstimatorDirect(torch.autograd.Function):
+    """Estimator whose translation and rotation inputs are the user's own tensors (eager reverse mode on
+    plain CPU float tensors: params.resolve(direct=True)): their cast, reshape and Rodrigues map are made
+    inside this one node instead of in three more, each a step of every forward and backward in Python.
+    The same arithmetic as that chain (rotations._Rodrigues), so the same gradients bit for bit."""
+
+    @staticmethod
+    def forward(config, seed, keep, direct, *inputs):
+        return Estimator.forward(config, seed, keep, *direct.resolved)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        config, seed, _keep, direct, *given = inputs
+        # the user's poses are saved too: a gradient made with create_graph must depend on them (_guard)
+        _setup(ctx, config, seed, direct.resolved, output, also=[given[i] for i in direct.pullbacks])
+        ctx.pullbacks = direct.pullbacks  # reverse mode only: nothing saved for forward
+
+    @staticmethod
+    def backward(ctx, grad_image, _ids, _token):
+        token, *saved = ctx.saved_tensors
+        tensors, users = saved[:len(saved) - len(ctx.pullbacks)], saved[len(saved) - len(ctx.pullbacks):]
+        grads = _input_grads(ctx, token, tensors, grad_image, list(ctx.needs_input_grad[4:]))
+        anchors = list(tensors)
+        for (i, (shape, dtype, J)), user in zip(ctx.pullbacks.items(), users):
+            anchors[i] = user
+            if grads[i] is not None:
+                g = grads[i] if J is None else (J * grads[i][..., None]).sum((-3, -2))
+                grads[i] = g.reshape(shape).to(dtype)
+        return (None, None, None, None, *_guard(grads, anchors))
+
+
 # torch.autograd.Function.apply binds the arguments of a setup_context-style Function with
 # inspect.signature on every call; a signature computed once spares it the parsing (~10 us a call).
-for _fn in (Estimator.forward, _NoSecondOrder.forward):
+for _fn in (Estimator.forward, EstimatorDirect.forward, _NoSecondOrder.forward):
     _fn.__signature__ = inspect.signature(_fn)
 
 
-def apply(config: Config, seed: int, keep: bool, inputs, kept=None):
+def apply(config: Config, seed: int, keep: bool, inputs, kept=None, direct=None):
     """((B, V, H, W, C) image, ids, token) = the estimator at ``inputs``; `kept`: they are the scene's own
-    constants, through which nothing can be differentiated (params.Resolved.constant), and this their dict."""
+    constants, through which nothing can be differentiated (params.Resolved.constant), and this their dict;
+    `direct`: params.Resolved.direct (the node takes those poses as the user gave them: EstimatorDirect)."""
+    if direct:
+        given = list(inputs)
+        for i, (user, _) in direct.items():
+            given[i] = user
+        return EstimatorDirect.apply(config, seed, keep, _Direct(inputs, direct), *given)
     if kept is not None and not torch.compiler.is_compiling():
         return _eager_forward(config, seed, keep, inputs, kept)
     if (not keep and not torch.compiler.is_compiling() and not _forward_ad_active()

@@ -51,7 +51,7 @@ import torch
 import torch.autograd.forward_ad as fwAD
 
 from . import _checks
-from .rotations import rotation_matrices
+from .rotations import _rodrigues_kernel, rotation_matrices
 
 MESH_KEYS = ("translation", "rotation", "albedo")
 ROTATION_KEYS = ("rotation", "camera_rotation")
@@ -78,6 +78,9 @@ class Resolved:
     mesh_grad: tuple     # per mesh: whether any of its parameters may be differentiated
     constant: bool = False  # made of the scene's own constants alone: nothing can be differentiated
     kept: dict = None       # with `constant`: what the kernel calls made of these tensors keep (_op._eager_forward)
+    # resolve(direct=True): index in tensors -> (the user's tensor, dR/dw of a rotation or None) for the
+    # poses the render's node takes as they are (their entries in tensors are then detached: _op.EstimatorDirect)
+    direct: dict = None
 
     def inputs(self) -> list:
         return list(self.tensors) + list(self.textures) + list(self.vertex_colors)
@@ -360,16 +363,18 @@ def _specs(M: int, V: int, L: int, P: int, D: int) -> dict:
     }
 
 
-def resolve(params, meshes, lights, cameras, background=0.0) -> Resolved:
-    """The kernels' inputs for these params (see the module docstring for the shapes)."""
+def resolve(params, meshes, lights, cameras, background=0.0, direct=False) -> Resolved:
+    """The kernels' inputs for these params (see the module docstring for the shapes); `direct`: the
+    caller's node may take the poses as the user gave them (Resolved.direct; render's does)."""
     if not params and isinstance(params, (dict, type(None))) and _is_number_rgb(background) \
             and not torch.compiler.is_compiling():
         return _unposed(meshes, lights, cameras, background)
     key = _signature(params, meshes, lights, cameras, background)
     layout = _layouts.get(key) if key is not None else None
     if layout is not None:  # checked before: its tensors alone
-        return _assemble(layout, params, {}, [None] * len(meshes), [None] * len(meshes), meshes, lights, cameras)
-    r, layout = _resolve(params, meshes, lights, cameras, background)
+        return _assemble(layout, params, {}, [None] * len(meshes), [None] * len(meshes), meshes, lights, cameras,
+                         direct)
+    r, layout = _resolve(params, meshes, lights, cameras, background, direct)
     if key is not None:
         if len(_layouts) >= 64:
             _layouts.clear()
@@ -415,7 +420,7 @@ def _unposed(meshes, lights, cameras, background) -> Resolved:
     return r
 
 
-def _resolve(params, meshes, lights, cameras, background):
+def _resolve(params, meshes, lights, cameras, background, direct=False):
     """(Resolved, its _Layout): the checks of every argument, then the tensors."""
     raw = _checked(params)
     M, L, V = len(meshes), len(lights), len(cameras)
@@ -463,7 +468,7 @@ def _resolve(params, meshes, lights, cameras, background):
             raise ValueError(f"params[{k!r}]: batch size {b} differs from the batch size {B} of params[{other!r}]")
     bg = bg.to(device="cpu", dtype=F64).reshape(1, -1)  # (1, 1) or (1, 3); a tensor's is this call's (never kept)
     layout = _Layout(tuple(point), tuple(directional), forms, B, dtype, device, bg)
-    return _assemble(layout, values, lists, textures, vcolors, meshes, lights, cameras), layout
+    return _assemble(layout, values, lists, textures, vcolors, meshes, lights, cameras, direct), layout
 
 
 @dataclass(frozen=True)
@@ -480,10 +485,29 @@ class _Layout:
     bg: torch.Tensor     # the background, float64 (1, 1) or (1, 3)
 
 
-def _assemble(layout: _Layout, values, lists, textures, vcolors, meshes, lights, cameras) -> Resolved:
-    """The kernels' tensors from params values of that layout (torch ops: differentiable)."""
+# The poses a node may take as the user gave them (Resolved.direct), by their index in Resolved.tensors.
+DIRECT_KEYS = {"rotation": 0, "translation": 1}
+
+
+def _eager_reverse() -> bool:
+    """Plain eager autograd: no torch.compile trace, torch.func transform or forward-mode AD."""
+    return not torch.compiler.is_compiling() and not _transform_active() and not _forward_ad_active()
+
+
+def _takes_direct(v, shape, full, B) -> bool:
+    """Whether the render's node may take params value v itself (its cast, reshape and Rodrigues map made
+    inside the node, not as autograd nodes of their own), in eager reverse mode: a plain CPU float tensor
+    that needs no expand."""
+    return shape == full and shape[0] == B and v.requires_grad and v.device.type == "cpu" and \
+        v.dtype in (torch.float32, F64)
+
+
+def _assemble(layout: _Layout, values, lists, textures, vcolors, meshes, lights, cameras, direct=False) -> Resolved:
+    """The kernels' tensors from params values of that layout (torch ops: differentiable); `direct`: see resolve."""
     M, L, V, B = len(meshes), len(lights), len(cameras), layout.B
     point, directional = layout.point, layout.directional
+    taken = {}  # Resolved.direct
+    direct = direct and _eager_reverse()
 
     def to64(x):
         return x.to(device="cpu", dtype=F64)
@@ -492,7 +516,13 @@ def _assemble(layout: _Layout, values, lists, textures, vcolors, meshes, lights,
     mesh_rows = [[False] * M]
     for k, v in values.items():
         b, shape, full = layout.forms[k]
-        if k in ROTATION_KEYS:  # cast and reshaped inside the rotation's one node
+        if direct and k in DIRECT_KEYS and _takes_direct(v, shape, full, B):
+            if k == "rotation":
+                items[k], J = _rodrigues_kernel(v, shape)
+            else:
+                items[k], J = _in_layout(v.detach(), shape, full), None
+            taken[DIRECT_KEYS[k]] = (v, J)
+        elif k in ROTATION_KEYS:  # cast and reshaped inside the rotation's one node
             rotations[k] = (v, shape, full)
         else:
             items[k] = _in_layout(v, shape, full)
@@ -527,7 +557,7 @@ def _assemble(layout: _Layout, values, lists, textures, vcolors, meshes, lights,
         return x if B == 1 else x.expand((B,) + tuple(x.shape[1:]))
 
     t = batched(items["translation"], (M, 3)) if "translation" in items else lead(k.t)
-    R = rotation("rotation", M) if "rotation" in rotations else lead(k.R)
+    R = rotation("rotation", M) if "rotation" in rotations else items["rotation"] if "rotation" in items else lead(k.R)
     albedo = batched(items["albedo"], (M, 3)) if "albedo" in items else lead(k.albedo)
     vec = lead(k.light_vec)
     for key, idx in (("light_position", point), ("light_direction", directional)):
@@ -554,4 +584,5 @@ def _assemble(layout: _Layout, values, lists, textures, vcolors, meshes, lights,
         return torch.zeros(0, dtype=F64) if x is None else to64(x)
 
     return Resolved([x.contiguous() for x in tensors], [given(x) for x in textures], [given(x) for x in vcolors],
-                    any(f[0] is not None for f in layout.forms.values()), layout.dtype, layout.device, mesh_grad)
+                    any(f[0] is not None for f in layout.forms.values()), layout.dtype, layout.device, mesh_grad,
+                    direct=taken or None)

@@ -98,7 +98,7 @@ def _make_config(mesh_ids, light_kinds, width, height, outputs, spp, filter, thr
 def _may_differentiate(r) -> bool:
     from .params import _tracked
 
-    return any(_tracked(x) for x in r.inputs() if x.numel())
+    return bool(r.direct) or any(_tracked(x) for x in r.inputs() if x.numel())
 
 
 _warned = set()
@@ -165,7 +165,7 @@ def render(meshes, cam, params=None, *, lights=(), spp=16, seed=0, filter="gauss
     cams, views = _cameras(cam)
     names = _outputs(outputs)
     seed = _seed(seed)
-    r = resolve(params, meshes, lights, cams, background)
+    r = resolve(params, meshes, lights, cams, background, direct=True)
     config = _config(meshes, lights, cams, names, spp, filter, threads, terms, edge_spp, r.dtype, r.mesh_grad,
                      sampler=sampler)
     keep = not r.constant and _may_differentiate(r)
@@ -173,7 +173,7 @@ def render(meshes, cam, params=None, *, lights=(), spp=16, seed=0, filter="gauss
         _warn_once("box", "filter='box' has zero derivative inside its support, so interior gradients miss the "
                    "motion of samples across pixel borders (silhouettes, sub-pixel motion); use filter='gaussian' "
                    "or 'tent' for gradients.")
-    img, ids, _ = _op.apply(config, seed, keep, r.inputs(), kept=r.kept)
+    img, ids, _ = _op.apply(config, seed, keep, r.inputs(), kept=r.kept, direct=r.direct)
     if keep and not torch.compiler.is_compiling() and not _is_transformed(img):
         _warn_if_nothing_visible(img, r, config)
     out = _split(img, ids, config, r.batched, views, r.device)
