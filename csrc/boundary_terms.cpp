@@ -483,11 +483,16 @@ bool BoundaryTerms::make_primary(int64_t k, PrimaryEdgeSample& out) const {
     out.nu[1] = -sgn * tx / tl;
     const SkipFaces own = edge_faces(E, c.mesh, c.edge);
     const double gap = depth_gap(tc, xw, length(E.end(c.edge, 1) - E.end(c.edge, 0)));
-    if (hidden(top, tc, xw, gap, own)) return false;  // the edge point is hidden
     const double world_per_px = xc.z / std::min(c_.intr.fx, c_.intr.fy);
     const double outside = std::max(kOutsidePx, kOutsideShadowOffsets * s_.shadow_offset(xw) / world_per_px);
     const Vec3 dir = mul(Rc, camera_ray_dir(c_.intr, out.u + outside * out.nu[0], out.v + outside * out.nu[1]));
-    const SingleHit h = first_hit_except(top, tc, dir, xc.z + gap, INFINITY, own);
+    // One ray from the camera, just outside the silhouette (dir has unit camera depth): a hit nearer
+    // than the edge (less the gap, as a fraction of the way to it) hides the edge point; one within the
+    // gap of the edge is its own surface, passed; beyond it lies B.
+    SingleHit h = first_hit_except(top, tc, dir, 0.0, INFINITY, own);
+    const double dist = length(xw - tc);
+    if (h.hit && dist > gap && h.t < xc.z * (1 - gap / dist)) return false;  // the edge point is hidden
+    if (h.hit && h.t < xc.z + gap) h = first_hit_except(top, tc, dir, xc.z + gap, INFINITY, own);
     if (!h.hit) return false;  // background behind: A_B - b = 0
     Vec3 xwB, nwB;
     if (!make_hit_record(top, s_, p_, h.mesh, h.face, h.b1, h.b2, dir, out.back, xwB, nwB)) return false;
@@ -677,11 +682,9 @@ bool BoundaryTerms::shadow_sample(int light, size_t cand, double lam, ShadowEdge
     const Vec3 ray = kind == LightKind::Point ? ew - lv : (1.0 / dl) * lv;
     const double dist = length(ray);
     if (!(dist > 0)) return false;
-    if (kind == LightKind::Point) {
-        if (hidden(top, lv, ew, depth_gap(lv, ew, feature), own)) return false;  // the edge is itself in shadow
-    } else if (first_hit_except(top, ew, -ray, depth_gap(ew, ew, feature), INFINITY, own).hit) {
-        return false;
-    }
+    // (a point light's ray past the edge, below, also tells whether the edge itself is lit)
+    if (kind == LightKind::Directional && first_hit_except(top, ew, -ray, depth_gap(ew, ew, feature), INFINITY, own).hit)
+        return false;  // the edge is itself in shadow
     // Pass just outside the occluder: offset normal to the plane of the light
     // and the edge (the shadow boundary's plane), away from the covered side.
     const Mat3 Ro = p_.mesh_R(c.mesh);
@@ -697,9 +700,13 @@ bool BoundaryTerms::shadow_sample(int light, size_t cand, double lam, ShadowEdge
     SingleHit h;
     Vec3 origin, dir;
     if (kind == LightKind::Point) {
+        // One ray from the light, passing just outside the edge: a hit before the edge (less the gap)
+        // puts the edge itself in shadow; one within the gap of it is the edge's own surface, passed.
         origin = lv;
         dir = ray - (toward * offset) * side;
-        h = first_hit_except(top, origin, dir, 1 + gap / dist, INFINITY, own);
+        h = first_hit_except(top, origin, dir, 0.0, INFINITY, own);
+        if (h.hit && dist > gap && h.t < 1 - gap / dist) return false;
+        if (h.hit && h.t < 1 + gap / dist) h = first_hit_except(top, origin, dir, 1 + gap / dist, INFINITY, own);
     } else {
         origin = ew - (toward * offset) * side;
         dir = ray;
