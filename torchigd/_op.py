@@ -273,15 +273,22 @@ class _Call:
         return self._arrays
 
     def looks(self, grads=False) -> list:
-        """The C++ Look of each mesh (made once per call and gradient choice: a kept call renders again)."""
-        key = (grads, tuple(self.needs) if grads and self.needs is not None else None)
+        """The C++ Look of each mesh, with the texture and vertex-colour gradients that `grads` and
+        self.needs want (made once per call and such choice: a kept call renders again, and a backward
+        that wants none of them reuses the forward's)."""
+        n, M = len(TENSORS), len(self.meshes)
+        wanted = tuple(self.needs[n:n + 2 * M]) if grads and self.needs is not None else ()
+        key = wanted if any(wanted) else ()
         kept = self.__dict__.setdefault("_looks", {})
         if key not in kept:
-            kept[key] = self._make_looks(grads)
+            kept[key] = self._make_looks(key)
         return kept[key]
 
-    def _make_looks(self, grads) -> list:
+    def _make_looks(self, wanted) -> list:
+        """`wanted`: per mesh whether its texture's gradient is wanted, then whether its vertex
+        colours' (empty: neither)."""
         T = _tracer()
+        M = len(self.meshes)
         out = []
         for m, mesh in enumerate(self.meshes):
             tex = self.textures[m] if self.textures[m] is not None else mesh._kernel_texture()
@@ -290,10 +297,7 @@ class _Call:
                 tex = tex.numpy()
             if isinstance(vc, Tensor):
                 vc = vc.numpy()
-            need_t = need_v = False
-            if grads and self.needs is not None:
-                need_t = self.needs[len(TENSORS) + m]
-                need_v = self.needs[len(TENSORS) + len(self.meshes) + m]
+            need_t, need_v = (bool(wanted[m]), bool(wanted[M + m])) if wanted else (False, False)
             out.append(T.Look(corner_uv=mesh.corner_uv, corner_normal=mesh.corner_normals, face_color=mesh.face_colors,
                               vertex_color=vc, texture=tex if mesh.corner_uv is not None else None,
                               nearest=mesh.texture_filter == "nearest", grad_texture=need_t, grad_vertex_color=need_v))
