@@ -236,21 +236,24 @@ def test_render_rotations_cast_and_reshape_inside_their_one_node():
     assert gradcheck(lambda v: _Rodrigues.apply(v, (1, 3)), (x,), check_forward_ad=True)
 
 
+@pytest.mark.parametrize("who", ["", "camera_"])
 @pytest.mark.parametrize("dtype,shape", [(torch.float32, (3,)), (F64, (1, 3)), (F64, (2, 1, 3))])
-def test_render_takes_the_users_poses_as_they_are_in_one_node(ellipsoid, monkeypatch, dtype, shape):
-    """In eager reverse mode the render's node takes the user's translation and rotation themselves
-    (their cast, reshape and Rodrigues map inside it): its inputs are the leaves, and the image and
-    gradients are bit for bit those of the chain of nodes (cast, view, _Rodrigues) it replaces."""
+def test_render_takes_the_users_poses_as_they_are_in_one_node(ellipsoid, monkeypatch, dtype, shape, who):
+    """In eager reverse mode the render's node takes the user's mesh or camera translation and rotation
+    themselves (their cast, reshape, Rodrigues map and the camera's product with its own rotation inside
+    it): its inputs are the leaves, and the image and gradients are bit for bit those of the chain of
+    nodes (cast, view, _Rodrigues, expand, bmm, add) it replaces."""
     from torchigd import params as params_module
 
     cam, lights = _view(16)
+    cam = torchigd.Camera.look_at((0.4, 0.3, 3.5), (0, 0, 0), fov=40, width=16, height=16) if who else cam
     gen = torch.Generator().manual_seed(5)
     t0 = (0.05 * torch.randn(shape, dtype=F64, generator=gen)).to(dtype)
     w0 = (0.2 * torch.randn(shape, dtype=F64, generator=gen)).to(dtype)
 
     def run():
         t, w = t0.clone().requires_grad_(), w0.clone().requires_grad_()
-        img = torchigd.render(ellipsoid, cam, {"translation": t, "rotation": w}, lights=lights, spp=4)
+        img = torchigd.render(ellipsoid, cam, {who + "translation": t, who + "rotation": w}, lights=lights, spp=4)
         (img * torch.linspace(0, 1, img.numel(), dtype=img.dtype).reshape(img.shape)).sum().backward()
         return img.detach(), t.grad, w.grad, img.grad_fn
 

@@ -767,20 +767,22 @@ class EstimatorJvp(Estimator):
 
 class _Direct:
     """What EstimatorDirect's node takes besides its inputs: the resolved tensors the kernels see, and per
-    pose given directly (params.Resolved.direct) its user's shape and dtype and dR/dw (None: a translation)."""
+    pose given directly (params.Resolved.direct) its user's shape and dtype, dR/dw (None: a translation)
+    and the camera's own rotation its matrix multiplies (None: a mesh's rotation or a translation)."""
 
     __slots__ = ("resolved", "pullbacks")
 
     def __init__(self, resolved, taken):
         self.resolved = resolved
-        self.pullbacks = {i: (tuple(user.shape), user.dtype, J) for i, (user, J) in taken.items()}
+        self.pullbacks = {i: (tuple(user.shape), user.dtype, J, C) for i, (user, J, C) in taken.items()}
 
 
 class EstimatorDirect(torch.autograd.Function):
-    """Estimator whose translation and rotation inputs are the user's own tensors (eager reverse mode on
-    plain CPU float tensors: params.resolve(direct=True)): their cast, reshape and Rodrigues map are made
-    inside this one node instead of in three more, each a step of every forward and backward in Python.
-    The same arithmetic as that chain (rotations._Rodrigues), so the same gradients bit for bit."""
+    """Estimator whose mesh and camera translation and rotation inputs are the user's own tensors (eager
+    reverse mode on plain CPU float tensors: params.resolve(direct=True)): their cast, reshape, Rodrigues
+    map (and a camera's product with its own rotation, and sum with its own position) are made inside
+    this one node instead of in three to eight more, each a step of every forward and backward in Python.
+    The same arithmetic as that chain (rotations._Rodrigues, the product's backward), so the same gradients."""
 
     @staticmethod
     def forward(config, seed, keep, direct, *inputs):
@@ -799,10 +801,11 @@ class EstimatorDirect(torch.autograd.Function):
         tensors, users = saved[:len(saved) - len(ctx.pullbacks)], saved[len(saved) - len(ctx.pullbacks):]
         grads = _input_grads(ctx, token, tensors, grad_image, list(ctx.needs_input_grad[4:]))
         anchors = list(tensors)
-        for (i, (shape, dtype, J)), user in zip(ctx.pullbacks.items(), users):
+        for (i, (shape, dtype, J, C)), user in zip(ctx.pullbacks.items(), users):
             anchors[i] = user
-            if grads[i] is not None:
-                g = grads[i] if J is None else (J * grads[i][..., None]).sum((-3, -2))
+            if grads[i] is not None:  # the backward of the chain of nodes this one replaces
+                g = grads[i] if C is None else grads[i] @ C.transpose(-1, -2)  # of R(w) @ C
+                g = g if J is None else (J * g[..., None]).sum((-3, -2))
                 grads[i] = g.reshape(shape).to(dtype)
         return (None, None, None, None, *_guard(grads, anchors))
 
@@ -819,7 +822,7 @@ def apply(config: Config, seed: int, keep: bool, inputs, kept=None, direct=None)
     `direct`: params.Resolved.direct (the node takes those poses as the user gave them: EstimatorDirect)."""
     if direct:
         given = list(inputs)
-        for i, (user, _) in direct.items():
+        for i, (user, _, _) in direct.items():
             given[i] = user
         return EstimatorDirect.apply(config, seed, keep, _Direct(inputs, direct), *given)
     if kept is not None and not torch.compiler.is_compiling():

@@ -78,8 +78,9 @@ class Resolved:
     mesh_grad: tuple     # per mesh: whether any of its parameters may be differentiated
     constant: bool = False  # made of the scene's own constants alone: nothing can be differentiated
     kept: dict = None       # with `constant`: what the kernel calls made of these tensors keep (_op._eager_forward)
-    # resolve(direct=True): index in tensors -> (the user's tensor, dR/dw of a rotation or None) for the
-    # poses the render's node takes as they are (their entries in tensors are then detached: _op.EstimatorDirect)
+    # resolve(direct=True): index in tensors -> (the user's tensor, dR/dw of a rotation or None, the camera's
+    # own rotation C that a camera rotation's matrix multiplies, R(w) @ C, or None) for the poses the
+    # render's node takes as they are (their entries in tensors are then detached: _op.EstimatorDirect)
     direct: dict = None
 
     def inputs(self) -> list:
@@ -486,7 +487,7 @@ class _Layout:
 
 
 # The poses a node may take as the user gave them (Resolved.direct), by their index in Resolved.tensors.
-DIRECT_KEYS = {"rotation": 0, "translation": 1}
+DIRECT_KEYS = {"rotation": 0, "translation": 1, "camera_rotation": 5, "camera_translation": 6}
 
 
 def _eager_reverse() -> bool:
@@ -517,11 +518,11 @@ def _assemble(layout: _Layout, values, lists, textures, vcolors, meshes, lights,
     for k, v in values.items():
         b, shape, full = layout.forms[k]
         if direct and k in DIRECT_KEYS and _takes_direct(v, shape, full, B):
-            if k == "rotation":
+            if k in ROTATION_KEYS:
                 items[k], J = _rodrigues_kernel(v, shape)
             else:
                 items[k], J = _in_layout(v.detach(), shape, full), None
-            taken[DIRECT_KEYS[k]] = (v, J)
+            taken[DIRECT_KEYS[k]] = [v, J, None]
         elif k in ROTATION_KEYS:  # cast and reshaped inside the rotation's one node
             rotations[k] = (v, shape, full)
         else:
@@ -569,6 +570,9 @@ def _assemble(layout: _Layout, values, lists, textures, vcolors, meshes, lights,
     cam_R, cam_t = lead(k.cam_R), lead(k.cam_t)
     if "camera_rotation" in rotations:
         cam_R = rotation("camera_rotation", V) @ cam_R
+    elif "camera_rotation" in items:  # taken directly: the node applies the product's backward too
+        taken[DIRECT_KEYS["camera_rotation"]][2] = cam_R
+        cam_R = items["camera_rotation"] @ cam_R
     if "camera_translation" in items:
         cam_t = cam_t + batched(items["camera_translation"], (V, 3))
     intr = lead(k.intr)
