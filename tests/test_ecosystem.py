@@ -172,6 +172,27 @@ def test_shade_and_gradient_image_under_torch_func_and_compile():
 
 # ---- 3. no silent second derivatives ----------------------------------------------------------------
 
+def test_batched_cotangents_work_through_torch_func_and_raise_clearly_through_is_grads_batched():
+    """torch.func.vmap over torch.func.vjp batches cotangents (one backward, the kept hits shared): the
+    same gradients as a loop. torch.autograd.grad's is_grads_batched (torch's legacy vmap) has no rule
+    for the kernels: it raises a message that names the way that works."""
+    mesh, cam, lights = _scene(12)
+    t, w = torch.tensor([0.01, 0.02, 0.0], dtype=F64), torch.tensor([0.1, 0.0, 0.05], dtype=F64)
+
+    def f(t, w):
+        return torchigd.render(mesh, cam, {"translation": t, "rotation": w}, lights=lights, spp=4)
+
+    img, vjp = torch.func.vjp(f, t, w)
+    V = torch.randn((3,) + img.shape, dtype=F64, generator=torch.Generator().manual_seed(0))
+    batched = torch.func.vmap(vjp)(V)
+    tt, ww = t.clone().requires_grad_(), w.clone().requires_grad_()
+    for k in range(3):
+        for got, want in zip(batched, torch.autograd.grad(f(tt, ww), (tt, ww), V[k])):
+            torch.testing.assert_close(got[k], want, rtol=1e-12, atol=1e-15)
+    with pytest.raises(RuntimeError, match="is_grads_batched.*torch.func.vmap over torch.func.vjp"):
+        torch.autograd.grad(f(tt, ww), (tt, ww), V, is_grads_batched=True)
+
+
 def test_double_backward_and_hessians_raise():
     mesh, cam, lights = _scene(8)
     r = torch.tensor([0.1, 0.2, 0.0], dtype=F64, requires_grad=True)

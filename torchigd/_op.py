@@ -661,6 +661,14 @@ def _forward_transforms() -> int:
     return sum(1 for i in stack if i.key() == torch._C._functorch.TransformType.Jvp)
 
 
+def _legacy_batched(x) -> bool:
+    """Whether x is a batched tensor of torch's legacy vmap (torch.autograd.grad's is_grads_batched)."""
+    try:
+        return bool(torch._C._functorch.is_legacy_batchedtensor(x))
+    except AttributeError:  # pragma: no cover
+        return False
+
+
 def _no_second_order():
     _NoSecondOrder.backward(None, None)
 
@@ -687,6 +695,10 @@ def _input_grads(ctx, token, tensors, grad_image, needs) -> list:
     """Estimator's backward before _guard: the gradient of each resolved input `needs` wants (else None)."""
     if _forward_transforms():  # forward over reverse (torch.func.hessian)
         _no_second_order()
+    if not torch.compiler.is_compiling() and _legacy_batched(grad_image):
+        raise RuntimeError("torchigd.render: torch.autograd.grad(..., is_grads_batched=True) is not supported (torch's "
+                           "legacy vmap has no rule for the render's kernels); use torch.func.vmap over "
+                           "torch.func.vjp, or torch.func.jacrev, which batch the cotangents in one pass")
     config = ctx.config
     n, M = len(TENSORS), len(config.mesh_ids)
     if torch.compiler.is_compiling() or any(_wrapped(x) for x in (grad_image, *tensors)):  # traced, or jacrev
