@@ -496,9 +496,9 @@ def _eager_reverse() -> bool:
 
 
 def _takes_direct(v, shape, full, B) -> bool:
-    """Whether the render's node may take params value v itself (its cast, reshape and Rodrigues map made
-    inside the node, not as autograd nodes of their own), in eager reverse mode: a plain CPU float tensor
-    that needs no expand."""
+    """Whether the render's node may take params value v itself (its cast, reshape, Rodrigues map and a
+    camera's composition with its own pose made inside the node, not as autograd nodes of their own), in
+    eager reverse mode: a plain CPU float tensor that needs no expand."""
     return shape == full and shape[0] == B and v.requires_grad and v.device.type == "cpu" and \
         v.dtype in (torch.float32, F64)
 
