@@ -94,6 +94,17 @@ bool hidden(const TopLevel& top, const Vec3& from, const Vec3& to, double gap, c
     return first_hit_except(top, from, to - from, 0.0, 1.0 - gap / dist, skip).hit;
 }
 
+// The first hit past an edge point on o + t dir (not one of `skip`), traced as one ray from o: false
+// when something lies before t_hidden (the edge point itself is hidden from o). Hits before t_beyond
+// are the edge's own surface and are passed (the ray is traced on from t_beyond).
+bool first_hit_past_edge(const TopLevel& top, const Vec3& o, const Vec3& dir, double t_hidden, double t_beyond,
+                         const SkipFaces& skip, SingleHit& h) {
+    h = first_hit_except(top, o, dir, 0.0, INFINITY, skip);
+    if (h.hit && h.t < t_hidden) return false;
+    if (h.hit && h.t < t_beyond) h = first_hit_except(top, o, dir, t_beyond, INFINITY, skip);
+    return true;
+}
+
 // Liang-Barsky: the part [s0, s1] of a + s (b - a), s in [0, 1], inside [lo, hx] x [lo, hy].
 bool clip_to_rect(const double a[2], const double b[2], double lo, double hx, double hy, double& s0, double& s1) {
     s0 = 0;
@@ -486,13 +497,12 @@ bool BoundaryTerms::make_primary(int64_t k, PrimaryEdgeSample& out) const {
     const double world_per_px = xc.z / std::min(c_.intr.fx, c_.intr.fy);
     const double outside = std::max(kOutsidePx, kOutsideShadowOffsets * s_.shadow_offset(xw) / world_per_px);
     const Vec3 dir = mul(Rc, camera_ray_dir(c_.intr, out.u + outside * out.nu[0], out.v + outside * out.nu[1]));
-    // One ray from the camera, just outside the silhouette (dir has unit camera depth): a hit nearer
-    // than the edge (less the gap, as a fraction of the way to it) hides the edge point; one within the
-    // gap of the edge is its own surface, passed; beyond it lies B.
-    SingleHit h = first_hit_except(top, tc, dir, 0.0, INFINITY, own);
+    // one ray from the camera just outside the silhouette (dir has unit camera depth): is the edge
+    // point hidden (nearer than it, less the gap as a fraction of the way), and what lies beyond (B)
     const double dist = length(xw - tc);
-    if (h.hit && dist > gap && h.t < xc.z * (1 - gap / dist)) return false;  // the edge point is hidden
-    if (h.hit && h.t < xc.z + gap) h = first_hit_except(top, tc, dir, xc.z + gap, INFINITY, own);
+    SingleHit h;
+    if (!first_hit_past_edge(top, tc, dir, dist > gap ? xc.z * (1 - gap / dist) : 0.0, xc.z + gap, own, h))
+        return false;  // the edge point is hidden
     if (!h.hit) return false;  // background behind: A_B - b = 0
     Vec3 xwB, nwB;
     if (!make_hit_record(top, s_, p_, h.mesh, h.face, h.b1, h.b2, dir, out.back, xwB, nwB)) return false;
@@ -700,13 +710,11 @@ bool BoundaryTerms::shadow_sample(int light, size_t cand, double lam, ShadowEdge
     SingleHit h;
     Vec3 origin, dir;
     if (kind == LightKind::Point) {
-        // One ray from the light, passing just outside the edge: a hit before the edge (less the gap)
-        // puts the edge itself in shadow; one within the gap of it is the edge's own surface, passed.
+        // one ray from the light passing just outside the edge: a hit before it puts the edge itself in shadow
         origin = lv;
         dir = ray - (toward * offset) * side;
-        h = first_hit_except(top, origin, dir, 0.0, INFINITY, own);
-        if (h.hit && dist > gap && h.t < 1 - gap / dist) return false;
-        if (h.hit && h.t < 1 + gap / dist) h = first_hit_except(top, origin, dir, 1 + gap / dist, INFINITY, own);
+        if (!first_hit_past_edge(top, origin, dir, dist > gap ? 1 - gap / dist : 0.0, 1 + gap / dist, own, h))
+            return false;
     } else {
         origin = ew - (toward * offset) * side;
         dir = ray;
