@@ -31,6 +31,7 @@ from torch import Tensor
 from . import _checks
 from .params import _forward_ad_active, _transform_active
 from .params import _is_transformed as _wrapped  # a tensor wrapped by torch.func
+from .rotations import _rodrigues_vjp
 
 F64 = torch.float64
 FILTERS = {"box": 0, "tent": 1, "gaussian": 2}
@@ -817,7 +818,7 @@ class EstimatorDirect(torch.autograd.Function):
             anchors[i] = user
             if grads[i] is not None:  # the backward of the chain of nodes this one replaces
                 g = grads[i] if C is None else grads[i] @ C.transpose(-1, -2)  # of R(w) @ C
-                g = g if J is None else (J * g[..., None]).sum((-3, -2))
+                g = g if J is None else _rodrigues_vjp(J, g)
                 grads[i] = g.reshape(shape).to(dtype)
         return (None, None, None, None, *_guard(grads, anchors))
 

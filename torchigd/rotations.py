@@ -79,6 +79,12 @@ def _rodrigues_kernel(w, shape):
     return torch.from_numpy(R).reshape(lead + (3, 3)), torch.from_numpy(J).reshape(lead + (3, 3, 3))
 
 
+def _rodrigues_vjp(J, grad_R):
+    """The gradient of w (its computed shape (..., 3)) from that of R = rotation_matrices(w), given the
+    kernel's dR/dw J (..., 3, 3, 3)."""
+    return (J * grad_R[..., None]).sum((-3, -2))
+
+
 class _Rodrigues(torch.autograd.Function):
     """axis_angle_to_matrix on a CPU float tensor, reshaped to `shape` and computed in float64, as one
     autograd node (the cast and the reshape included): the Jacobian comes with R, and the backward
@@ -102,7 +108,7 @@ class _Rodrigues(torch.autograd.Function):
                 (g,) = torch.autograd.grad(axis_angle_to_matrix(w.to(torch.float64).reshape(ctx.shape)), w, grad_R,
                                            create_graph=True)
             return g, None
-        return (J * grad_R[..., None]).sum((-3, -2)).reshape(w.shape).to(w.dtype), None
+        return _rodrigues_vjp(J, grad_R).reshape(w.shape).to(w.dtype), None
 
     @staticmethod
     def jvp(ctx, dw, _shape=None):
