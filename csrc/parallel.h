@@ -11,6 +11,7 @@
 #include <functional>
 #include <mutex>
 #include <pthread.h>
+#include <sched.h>
 #include <stdexcept>
 #include <thread>
 #include <utility>
@@ -195,6 +196,7 @@ class WorkerPool {
         job.n = n;
         job.limit = std::min({threads, n, size() + 1}) - 1;  // workers beside this thread
         job.task = &task;
+        steer_workers();
         std::unique_lock<std::mutex> lock(mutex_);
         job_ = &job;
         ++generation_;
@@ -251,9 +253,13 @@ class WorkerPool {
         std::exception_ptr error;
     };
     explicit WorkerPool(int count) {
+        CPU_ZERO(&started_on_);
+        if (sched_getaffinity(0, sizeof started_on_, &started_on_) != 0) CPU_ZERO(&started_on_);  // the workers inherit it
         for (int t = 0; t < count; ++t) {
             try {
-                std::thread([this] { loop(); }).detach();
+                std::thread worker([this] { loop(); });
+                workers_.push_back(worker.native_handle());
+                worker.detach();  // the handle stays valid: the thread never ends
                 ++size_;
             } catch (...) {  // fewer threads than cores: the pool serves loops that ask for no more
                 break;
@@ -271,6 +277,21 @@ class WorkerPool {
     static bool& failed() {
         static bool f = false;
         return f;
+    }
+    // Linux wakes a sleeping worker on the CPU of the thread that woke it when it judges the two
+    // to share a cache ("wake affine"); here that put a 64^2 render's worker beside the calling
+    // thread for up to 12 ms while the other core idled, the two taking turns (perf sched
+    // timehist): 2 threads ran it only 1.34x faster than 1. So the workers may run on any CPU
+    // they were started with, except the one the calling thread is on (set again only when that
+    // changes: the calling thread, running, keeps its CPU while the loop runs). No effect on any result.
+    void steer_workers() {
+        const int cpu = sched_getcpu();
+        if (cpu < 0 || cpu == steered_cpu_) return;
+        steered_cpu_ = cpu;
+        cpu_set_t set = started_on_;
+        if (CPU_COUNT(&set) < 2) return;  // one CPU to run on (or no answer): nothing to steer
+        CPU_CLR(cpu, &set);
+        for (pthread_t t : workers_) pthread_setaffinity_np(t, sizeof set, &set);
     }
     void loop() {
         uint64_t seen = 0;
@@ -295,6 +316,9 @@ class WorkerPool {
         }
     }
     int size_ = 0;
+    std::vector<pthread_t> workers_;
+    cpu_set_t started_on_;  // the CPUs the workers were started with
+    int steered_cpu_ = -1;  // the CPU the workers were last steered off (under busy_)
     std::mutex busy_, mutex_;
     std::condition_variable wake_, done_;
     Job* job_ = nullptr;

@@ -2,6 +2,7 @@
 import builtins
 import gc
 import os
+import sys
 import threading
 import time
 
@@ -150,6 +151,33 @@ def test_a_forked_child_renders_with_its_own_workers(sphere):
     got = os.read(read, 1)
     os.close(read)
     assert got == b"1", "the forked child hung or rendered something else"
+
+
+def _allowed_cpus(tid):
+    with open(f"/proc/self/task/{tid}/status") as f:
+        line = next(x for x in f if x.startswith("Cpus_allowed_list:"))
+    cpus = set()
+    for part in line.split(":", 1)[1].strip().split(","):
+        lo, _, hi = part.partition("-")
+        cpus.update(range(int(lo), int(hi or lo) + 1))
+    return cpus
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux") or len(os.sched_getaffinity(0)) < 2,
+                    reason="steering needs Linux and two CPUs")
+def test_the_pools_workers_are_steered_off_the_calling_threads_cpu(sphere):
+    """Linux may wake a worker on the CPU of the thread that woke it and leave another core idle
+    (parallel.h: steer_workers); the workers must be kept off the CPU the calling thread is on."""
+    everything = os.sched_getaffinity(0)
+    _job(sphere, 1)  # the pool exists, with this thread's CPUs
+    try:
+        for cpu in sorted(everything)[:2]:
+            os.sched_setaffinity(0, {cpu})  # this thread only (Linux): it now runs on `cpu`
+            _job(sphere, 1)
+            masks = [_allowed_cpus(tid) for tid in os.listdir("/proc/self/task")]
+            assert everything - {cpu} in masks, f"no worker kept off CPU {cpu}: {masks}"
+    finally:
+        os.sched_setaffinity(0, everything)
 
 
 def test_threads_match_serial(sphere):
