@@ -281,6 +281,34 @@ def test_explain_reports_what_render_computes(monkeypatch):
         assert [c.names for c in seen] == [explained.terms] and seen[0].reasons == explained.reasons
 
 
+def test_a_lone_meshs_kept_choice_is_the_one_choose_makes(bunny, sphere, monkeypatch):
+    """A lone mesh's boundary-term choice is kept per config and differentiated inputs (no position
+    enters it: _op._boundary_choice); every backward's must equal a fresh choice, whatever moved."""
+    import torchigd.terms as terms
+    from conftest import bunny_view
+
+    monkeypatch.setattr(_op, "_lone_choices", {})
+    seen = []
+    real = _op._boundary_choice
+    monkeypatch.setattr(_op, "_boundary_choice", lambda call: seen.append((call, real(call))) or seen[-1][1])
+    for mesh in (bunny, sphere):  # concave, convex
+        cam, lights = bunny_view(mesh, 16)
+        lo, hi = mesh.bounds()
+        size = float(np.linalg.norm(hi - lo))
+        for wrt in ("translation", "rotation", "light_position", "camera_translation"):
+            for step in (0.0, 0.05, -0.1):  # the same config at other poses, lights and cameras
+                value = torch.tensor(cam.position if wrt == "camera_translation" else
+                                     lights[0].position if wrt == "light_position" else [0.0, 0.0, 0.0]) + step * size
+                for outputs in (None, ("mask",)):
+                    out = torchigd.render(mesh, cam, {wrt: value.requires_grad_()}, lights=lights, spp=2,
+                                          outputs=outputs)
+                    (out if outputs is None else out["mask"]).sum().backward()
+    assert len(seen) == 2 * 4 * 3 * 2 and len(_op._lone_choices) == 2 * 4 * 2  # kept, and asked again
+    for call, kept in seen:
+        assert kept == _op._choice_key(terms.choose_for_call(call))
+    assert len({kept for _, kept in seen}) >= 4  # what moves and what is rendered change the choice
+
+
 # ---- 6. one signature style, intersect as torch, seeds, names ----------------------------------------------
 
 def test_options_are_keyword_only_everywhere():

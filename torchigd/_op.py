@@ -312,9 +312,7 @@ class _Call:
                                                if k in ("light_vec", "light_I", "cam_R", "cam_t", "intr", "background"))
         choice = None
         if boundary and c.terms != "interior":  # terms="interior" chooses no boundary term: the same Settings
-            from .terms import choose_for_call
-
-            choice = _choice_key(choose_for_call(self))
+            choice = _boundary_choice(self)
         return _kept_settings(c, self.seed, scene_grad, choice)
 
     def bvhs(self):
@@ -325,6 +323,28 @@ class _Call:
         if samples is None:
             raise ValueError("samples: the traced samples no longer exist")
         return samples.records
+
+
+# A lone mesh's boundary-term choice, per config and differentiated inputs: terms.choose reads no
+# position, light or camera vector for one mesh (it can hide or cross no other), only what moves,
+# the light kinds, the outputs and whether the mesh is convex or planar (fixed with its uid, which
+# the config names). A pose fit's every backward asked again (~70 us, 2-3x that between renders).
+_lone_choices: dict = {}
+
+
+def _boundary_choice(call: _Call) -> tuple:
+    """_choice_key(terms.choose_for_call(call)), kept for a lone mesh."""
+    from .terms import choose_for_call
+
+    if len(call.meshes) != 1:
+        return _choice_key(choose_for_call(call))
+    key = (call.config, tuple(call.needs or ()))
+    got = _lone_choices.get(key)
+    if got is None:
+        if len(_lone_choices) >= 256:  # bounded like _kept_settings: a long session's configs come and go
+            _lone_choices.clear()
+        got = _lone_choices[key] = _choice_key(choose_for_call(call))
+    return got
 
 
 def _choice_key(choice) -> tuple:
