@@ -849,6 +849,13 @@ for _fn in (Estimator.forward, EstimatorDirect.forward, _NoSecondOrder.forward):
     _fn.__signature__ = inspect.signature(_fn)
 
 
+# torch.autograd.Function.apply binds its arguments to forward's signature (inspect) and walks them for
+# dead torch.func wrappers before it calls the C++ apply (~55 us a call here, a tight loop). The direct
+# node's are all positional (forward has no defaults) and taken only in eager reverse mode
+# (params._takes_direct), so apply() calls the C++ apply itself where none is wrapped.
+_apply_direct = super(torch.autograd.Function, EstimatorDirect).apply
+
+
 def apply(config: Config, seed: int, keep: bool, inputs, kept=None, direct=None):
     """((B, V, H, W, C) image, ids, token) = the estimator at ``inputs``; `kept`: they are the scene's own
     constants, through which nothing can be differentiated (params.Resolved.constant), and this their dict;
@@ -857,7 +864,9 @@ def apply(config: Config, seed: int, keep: bool, inputs, kept=None, direct=None)
         given = list(inputs)
         for i, (user, _, _) in direct.items():
             given[i] = user
-        return EstimatorDirect.apply(config, seed, keep, _Direct(inputs, direct), *given)
+        if any(_wrapped(x) for x in given):  # a tensor left by a finished torch.func transform: Function.apply unwraps it
+            return EstimatorDirect.apply(config, seed, keep, _Direct(inputs, direct), *given)
+        return _apply_direct(config, seed, keep, _Direct(inputs, direct), *given)
     if kept is not None and not torch.compiler.is_compiling():
         return _eager_forward(config, seed, keep, inputs, kept)
     if (not keep and not torch.compiler.is_compiling() and not _forward_ad_active()
