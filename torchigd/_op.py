@@ -850,10 +850,11 @@ for _fn in (Estimator.forward, EstimatorDirect.forward, _NoSecondOrder.forward):
 
 
 # torch.autograd.Function.apply binds its arguments to forward's signature (inspect) and walks them for
-# dead torch.func wrappers before it calls the C++ apply (~55 us a call here, a tight loop). The direct
-# node's are all positional (forward has no defaults) and taken only in eager reverse mode
-# (params._takes_direct), so apply() calls the C++ apply itself where none is wrapped.
+# dead torch.func wrappers before it calls the C++ apply (~55 us a call here, a tight loop). The eager
+# nodes' arguments are all positional (forward has no defaults), so apply() calls the C++ apply itself
+# (which also runs jvp under forward-mode AD) where no torch.func transform runs and nothing is wrapped.
 _apply_direct = super(torch.autograd.Function, EstimatorDirect).apply
+_apply_jvp = super(torch.autograd.Function, EstimatorJvp).apply
 
 
 def apply(config: Config, seed: int, keep: bool, inputs, kept=None, direct=None):
@@ -878,4 +879,6 @@ def apply(config: Config, seed: int, keep: bool, inputs, kept=None, direct=None)
             return _forward_op(list(inputs[:n]), list(inputs[n:n + M]), list(inputs[n + M:]), seed, keep,
                                *_encode(config))
         return Estimator.apply(config, seed, keep, *inputs)
-    return EstimatorJvp.apply(config, seed, keep, *inputs)
+    if _transform_active() or any(_wrapped(x) for x in inputs):  # torch.func: Function.apply's custom_function_call
+        return EstimatorJvp.apply(config, seed, keep, *inputs)
+    return _apply_jvp(config, seed, keep, *inputs)
