@@ -849,12 +849,16 @@ for _fn in (Estimator.forward, EstimatorDirect.forward, _NoSecondOrder.forward):
     _fn.__signature__ = inspect.signature(_fn)
 
 
-# torch.autograd.Function.apply binds its arguments to forward's signature (inspect) and walks them for
-# dead torch.func wrappers before it calls the C++ apply (~55 us a call here, a tight loop). The eager
-# nodes' arguments are all positional (forward has no defaults), so apply() calls the C++ apply itself
-# (which also runs jvp under forward-mode AD) where no torch.func transform runs and nothing is wrapped.
-_apply_direct = super(torch.autograd.Function, EstimatorDirect).apply
-_apply_jvp = super(torch.autograd.Function, EstimatorJvp).apply
+def _eager_apply(cls, *args):
+    """cls.apply(*args) for an eager node. torch.autograd.Function.apply binds its arguments to forward's
+    signature (inspect) and walks them for dead torch.func wrappers before it calls the C++ apply (~55 us a
+    call here, a tight loop); the nodes' arguments are all positional (forward has no defaults), so the
+    C++ apply (which also runs jvp under forward-mode AD) is called itself where no torch.func transform
+    runs and no tensor is wrapped (torch.func needs Function.apply's custom_function_call, and a tensor
+    left by a finished transform its unwrapping)."""
+    if _transform_active() or any(isinstance(x, Tensor) and _wrapped(x) for x in args):
+        return cls.apply(*args)
+    return super(torch.autograd.Function, cls).apply(*args)
 
 
 def apply(config: Config, seed: int, keep: bool, inputs, kept=None, direct=None):
@@ -865,9 +869,7 @@ def apply(config: Config, seed: int, keep: bool, inputs, kept=None, direct=None)
         given = list(inputs)
         for i, (user, _, _) in direct.items():
             given[i] = user
-        if any(_wrapped(x) for x in given):  # a tensor left by a finished torch.func transform: Function.apply unwraps it
-            return EstimatorDirect.apply(config, seed, keep, _Direct(inputs, direct), *given)
-        return _apply_direct(config, seed, keep, _Direct(inputs, direct), *given)
+        return _eager_apply(EstimatorDirect, config, seed, keep, _Direct(inputs, direct), *given)
     if kept is not None and not torch.compiler.is_compiling():
         return _eager_forward(config, seed, keep, inputs, kept)
     if (not keep and not torch.compiler.is_compiling() and not _forward_ad_active()
@@ -879,6 +881,4 @@ def apply(config: Config, seed: int, keep: bool, inputs, kept=None, direct=None)
             return _forward_op(list(inputs[:n]), list(inputs[n:n + M]), list(inputs[n + M:]), seed, keep,
                                *_encode(config))
         return Estimator.apply(config, seed, keep, *inputs)
-    if _transform_active() or any(_wrapped(x) for x in inputs):  # torch.func: Function.apply's custom_function_call
-        return EstimatorJvp.apply(config, seed, keep, *inputs)
-    return _apply_jvp(config, seed, keep, *inputs)
+    return _eager_apply(EstimatorJvp, config, seed, keep, *inputs)
