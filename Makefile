@@ -6,8 +6,10 @@ PY ?= python3
 setup:
 	bash scripts/setup.sh
 
+# OMP_WAIT_POLICY: torch's OpenMP workers sleep at once instead of spinning on the render's cores
+# (README: In the torch ecosystem); a value of your own is kept
 demo: setup
-	$(PY) examples/pose_fit.py
+	OMP_WAIT_POLICY=$${OMP_WAIT_POLICY:-PASSIVE} $(PY) examples/pose_fit.py
 
 test: setup
 	$(PY) -m pytest -q

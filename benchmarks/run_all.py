@@ -4,7 +4,7 @@ import subprocess
 import sys
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-SCRIPTS = ["speed.py", "feature_cost.py", "solver.py", "gradient_cost.py", "sampler_noise.py", "vs_mitsuba.py", "boundary_cost.py",
+SCRIPTS = ["speed.py", "torch_threads.py", "feature_cost.py", "solver.py", "gradient_cost.py", "sampler_noise.py", "vs_mitsuba.py", "boundary_cost.py",
            "primary_guide.py"]
 
 if __name__ == "__main__":
