@@ -186,6 +186,16 @@ def markdown_table(header, rows) -> str:
     return "\n".join(out)
 
 
+def write_results(filename: str, heading: str, parts) -> None:
+    """Prints each (title, table) of `parts` and writes them all under `heading` to benchmarks/`filename`."""
+    text = f"# {heading}\n\n"
+    for title, table in parts:
+        print(f"\n{title}\n{table}")
+        text += f"## {title}\n\n{table}\n\n"
+    with open(os.path.join(HERE, filename), "w") as f:
+        f.write(text)
+
+
 def peak_rss_mb() -> float:
     import resource
 

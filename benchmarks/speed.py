@@ -26,7 +26,7 @@ import torch
 
 import torchigd
 from common import (HERE, bare_embree, fandisk_scene, interleaved_times, markdown_table, scaled_bunny_scene,
-                    spot_scene)
+                    spot_scene, write_results)
 
 SPP = 16
 
@@ -164,12 +164,7 @@ def main():
          small_images_table(args.repeat)),
         ("Jacobians in one pass (goal: K = 6 <= 2.5x one jvp)", jacobian_table(args.repeat)),
     ]
-    text = "# Speed (2 cores; ratios of minima of interleaved runs in one process)\n\n"
-    for title, table in parts:
-        print(f"\n{title}\n{table}")
-        text += f"## {title}\n\n{table}\n\n"
-    with open(os.path.join(HERE, "results_speed.md"), "w") as f:
-        f.write(text)
+    write_results("results_speed.md", "Speed (2 cores; ratios of minima of interleaved runs in one process)", parts)
 
 
 if __name__ == "__main__":

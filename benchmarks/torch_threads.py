@@ -28,7 +28,8 @@ import sys
 import numpy as np
 import torch
 
-from common import HERE, fandisk_scene, interleaved_runs, markdown_table, scaled_bunny_scene, spot_scene
+from common import (HERE, fandisk_scene, interleaved_runs, markdown_table, scaled_bunny_scene, spot_scene,
+                    write_results)
 from speed import forward_backward
 
 EXAMPLE = os.path.join(HERE, "..", "examples", "pose_fit.py")
@@ -107,12 +108,7 @@ def main():
               in_process_table(args.sizes, args.repeat)),
              ("OMP_WAIT_POLICY=PASSIVE and OMP_NUM_THREADS=1 against the default, the pose-fit demo in alternating processes",
               process_table(args.rounds))]
-    text = "# torch's OpenMP threads beside the renderer's (2 cores)\n\n"
-    for title, table in parts:
-        print(f"\n{title}\n{table}")
-        text += f"## {title}\n\n{table}\n\n"
-    with open(os.path.join(HERE, "results_torch_threads.md"), "w") as f:
-        f.write(text)
+    write_results("results_torch_threads.md", "torch's OpenMP threads beside the renderer's (2 cores)", parts)
 
 
 if __name__ == "__main__":
