@@ -205,6 +205,31 @@ def ridge(size=64) -> Scene:
                  0.5 * _pixel(cam, RIDGE_VIEW["eye"][2]))
 
 
+def crossing_cards(size=64, one_mesh=True) -> Scene:
+    """Two cards crossing along the vertical line through the origin (30 degrees either side of facing
+    the camera), a red one and a blue one, under ambient light: the image is red on one side of the
+    line and blue on the other. `one_mesh`: the two cards are one mesh crossing itself, moving in x
+    (the line moves with both); else two meshes, the red one alone moving in x (the line slides
+    along the blue one at half the red one's speed)."""
+    t = np.radians(30.0)
+    red = quad((0, 0, 0), (0.4 * np.cos(t), 0, 0.4 * np.sin(t)), (0, 0.35, 0))
+    blue = quad((0, 0, 0), (0.4 * np.cos(t), 0, -0.4 * np.sin(t)), (0, 0.35, 0))
+    colours = np.array([[0.8, 0.3, 0.2]] * 2 + [[0.2, 0.4, 0.8]] * 2)
+    lights = [torchigd.AmbientLight(1.0)]
+    cam = _camera(size)
+    if one_mesh:
+        mesh = torchigd.Mesh(np.concatenate([red.vertices, blue.vertices]), np.concatenate([red.faces, blue.faces + 4]),
+                             face_colors=colours)
+        return Scene("one mesh crossing itself (x)", [mesh], cam, lights, "translation",
+                     torch.tensor([1.0, 0.0, 0.0], dtype=F64), 0.5 * _pixel(cam, 2.4))
+    cards = [torchigd.Mesh(red.vertices, red.faces, face_colors=colours[:2]),
+             torchigd.Mesh(blue.vertices, blue.faces, face_colors=colours[2:])]
+    d = torch.zeros(2, 3, dtype=F64)
+    d[0, 0] = 1.0
+    return Scene("two crossing meshes, the red one moving (red x)", cards, cam, lights, "translation", d,
+                 0.5 * _pixel(cam, 2.4))
+
+
 def unwelded(mesh: torchigd.Mesh) -> torchigd.Mesh:
     """The same surface with every face on its own three vertices (how STL and flat-shaded glTF store it)."""
     return torchigd.Mesh(mesh.vertices[mesh.faces].reshape(-1, 3), np.arange(3 * len(mesh.faces)).reshape(-1, 3),

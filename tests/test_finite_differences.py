@@ -82,6 +82,36 @@ def test_bunny_gradient_image_figure(bunny):
     assert np.isfinite(err) and err < 0.5
 
 
+def test_a_mesh_crossing_itself_needs_no_curve_term():
+    """One mesh made of two crossing cards, red and blue: the line where they cross is a colour jump
+    that moves with both of its surfaces, so the interior term carries it (like a crease) and
+    terms="auto" samples no curve for one mesh. The same cards as two meshes, the red one alone
+    moving, are the contrast: there the line slides along the blue card at half the red one's
+    speed, the interior term alone is far off and the intersection term is needed."""
+    size = 48
+    columns = (np.arange(size) - (size - 1) / 2)[None, :, None]
+    w = smooth_weight(size, size, seed=3) * torch.tensor(np.exp(-(columns / 5.0) ** 2) * np.ones((size, 1, 3)))
+    one = scenes.crossing_cards(size, one_mesh=True)
+    row = torchigd.render(one.meshes, one.cam, {}, lights=one.lights, spp=16).numpy()[size // 2]
+    assert row[size // 2 + 3, 0] > 2 * row[size // 2 + 3, 2] and row[size // 2 - 4, 2] > 2 * row[size // 2 - 4, 0]
+    moving = {one.key: one.direction.clone().requires_grad_(True)}
+    e = torchigd.explain(one.meshes, one.cam, moving, lights=one.lights)
+    assert e.edges["intersection_segments"] == 0, e
+    fd = scalar_fd(one.meshes, one.cam, one.lights, one.key, one.direction, one.step, w, spp=128, seeds=range(100, 103))
+    for terms in ("interior", "auto"):
+        g = scalar_grad(one.meshes, one.cam, one.lights, one.key, one.direction, w, spp=32, seeds=range(4), terms=terms)
+        ok, diff, se = agree(g, fd)
+        print(f"one mesh crossing itself, {terms}: {g.mean():.2f} +- {g.std() / 2:.2f}, FD {fd.mean():.2f}")
+        assert ok, (terms, g, fd, diff, se)
+    two = scenes.crossing_cards(size, one_mesh=False)
+    fd = scalar_fd(two.meshes, two.cam, two.lights, two.key, two.direction, two.step, w, spp=128, seeds=range(100, 103))
+    g = {terms: scalar_grad(two.meshes, two.cam, two.lights, two.key, two.direction, w, spp=32, seeds=range(4),
+                            terms=terms) for terms in ("interior", "auto")}
+    print(f"two meshes, red moving: interior {g['interior'].mean():.2f}, auto {g['auto'].mean():.2f}, FD {fd.mean():.2f}")
+    assert not agree(g["interior"], fd)[0] and abs(g["interior"].mean() - fd.mean()) > 0.5 * abs(fd.mean())
+    assert agree(g["auto"], fd)[0], (g["auto"], fd)
+
+
 def test_flat_ridge_crease_moves_with_the_mesh():
     """Two flat quads meeting in a ridge, lit from one side: the crease is a brightness jump inside the
     mesh (no silhouette, no occlusion) that moves with it. The interior term carries it (the filter
