@@ -87,6 +87,17 @@ def check_bits(pkgs):
             same = all(np.array_equal(a, b) for a, b in zip(*outs))
             print(f"{name}, {spp} spp: image, translation and rotation gradients "
                   f"{'bit-identical' if same else 'differ by at most ' + ', '.join(f'{d:.3g}' for d in diffs)}")
+        # forward mode: the image's Jacobian along 6 pose directions in one pass (the K-tangent kernel)
+        jacs = [[j.numpy() for j in jacobian6(p, *scene(p, name, 48), torch.float64)] for p in pkgs]
+        same = all(np.array_equal(a, b) for a, b in zip(*jacs))
+        diff = max(float(np.abs(a - b).max()) for a, b in zip(*jacs))
+        print(f"{name}, 16 spp: Jacobian (6 directions) {'bit-identical' if same else f'differs by at most {diff:.3g}'}")
+
+
+def jacobian6(pkg, mesh, cam, lights, dtype=torch.float32):
+    t, w = torch.zeros(3, dtype=dtype), torch.zeros(3, dtype=dtype)
+    return pkg.jacobian(lambda t, w: pkg.render(mesh, cam, {"translation": t, "rotation": w}, lights=lights, spp=16,
+                                                terms="interior"), [t, w])
 
 
 def time_pair(pkgs, labels, name, size, reps, spp=16, threads=None):
@@ -104,6 +115,7 @@ def time_pair(pkgs, labels, name, size, reps, spp=16, threads=None):
         for terms in ("interior", "auto"):
             runs[(label, "fwd+bwd " + terms)] = lambda pkg=pkg, s=(mesh, cam, lights), terms=terms: \
                 render_and_grad(pkg, *s, terms, spp=spp, threads=threads)
+        runs[(label, "jacobian K=6")] = lambda pkg=pkg, s=(mesh, cam, lights): jacobian6(pkg, *s)
         # the boundary terms' planning and sampling alone (explain traces every edge sample once)
         runs[(label, "boundary samples")] = lambda pkg=pkg, mesh=mesh, cam=cam, lights=lights: pkg.explain(
             mesh, cam, {"translation": torch.zeros(3, requires_grad=True)}, lights=lights, spp=spp, terms="auto",
@@ -118,7 +130,7 @@ def time_pair(pkgs, labels, name, size, reps, spp=16, threads=None):
             times[k].append(time.perf_counter() - t0)
     p = min(times["probe"])
     print(f"{size}² {name}, {spp} spp (probe {p * 1e3:.2f} ms)")
-    for what in ("forward", "fwd+bwd interior", "fwd+bwd auto", "boundary samples"):
+    for what in ("forward", "fwd+bwd interior", "fwd+bwd auto", "jacobian K=6", "boundary samples"):
         a, b = np.array(times[(labels[0], what)]), np.array(times[(labels[1], what)])
         q = np.percentile(b / a, [25, 50, 75])
         print(f"  {what:17s} / probe: {labels[0]} {a.min() / p:.3f}, {labels[1]} {b.min() / p:.3f};"

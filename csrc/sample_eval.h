@@ -427,15 +427,28 @@ inline void splat_tangent(const SampleEval& e, const HitRecord& r, const SampleC
         if (chn.normal >= 0)
             for (int q = 0; q < 3; ++q) dval[k][chn.normal + q] = dns[q];
     }
+    // Each of a pixel's K * C values q = k C + ch gets its factors laid out at q, so that the loop
+    // over a tap's values runs in SIMD lanes (over 3 channels of each k it barely did) with the
+    // same arithmetic per value: K = 6 tangents, 18 values a tap.
+    const int Q = K * C;
+    alignas(64) double q_du[kMaxK * Channels::kMax], q_dv[kMaxK * Channels::kMax], q_vmb[kMaxK * Channels::kMax],
+        q_dval[kMaxK * Channels::kMax], q_dlogJ[kMaxK * Channels::kMax];
+    for (int k = 0; k < K; ++k)
+        for (int ch = 0; ch < C; ++ch) {
+            const int q = k * C + ch;
+            q_du[q] = du[k];
+            q_dv[q] = dv[k];
+            q_vmb[q] = vmb[ch];
+            q_dval[q] = dval[k][ch];
+            q_dlogJ[q] = dlogJ[k];
+        }
     const double kw = weight * e.jr;
     for_each_tap(Footprint(s.filter, pr.u, pr.v), img.row0, img.row1, img.width,
                  [&](int row, int col, double w, double wu, double wv) {
-                     double* px = img.pixel(row, col);
-                     for (int k = 0; k < K; ++k) {
-                         const double dw = wu * du[k] + wv * dv[k];
-                         double* pk = px + k * C;
-                         for (int ch = 0; ch < C; ++ch)
-                             pk[ch] += kw * (dw * vmb[ch] + w * dval[k][ch] + w * vmb[ch] * dlogJ[k]);
+                     double* __restrict px = img.pixel(row, col);
+                     for (int q = 0; q < Q; ++q) {
+                         const double dw = wu * q_du[q] + wv * q_dv[q];
+                         px[q] += kw * (dw * q_vmb[q] + w * q_dval[q] + w * q_vmb[q] * q_dlogJ[q]);
                      }
                  });
 }
