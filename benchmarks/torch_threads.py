@@ -28,9 +28,8 @@ import sys
 import numpy as np
 import torch
 
-from common import (HERE, fandisk_scene, interleaved_runs, markdown_table, scaled_bunny_scene, spot_scene,
-                    write_results)
-from speed import forward_backward
+from common import HERE, interleaved_runs, markdown_table, write_results
+from speed import forward_backward, scenes
 
 EXAMPLE = os.path.join(HERE, "..", "examples", "pose_fit.py")
 
@@ -39,10 +38,7 @@ def in_process_table(sizes, repeat):
     default = torch.get_num_threads()
     rows = []
     for size in sizes:
-        for name, made in (("bunny x10", scaled_bunny_scene(size)), ("Spot, textured + smooth", spot_scene(size)),
-                           ("fandisk", fandisk_scene(size))):
-            if made is None:
-                continue
+        for name, made in scenes(size):
             step = forward_backward(*made[:3], "interior")
 
             def with_threads(n):
