@@ -102,6 +102,12 @@ const MeshEdges& MeshBVH::edges() const {
     return edges_;
 }
 
+const std::vector<Box>& MeshBVH::clusters() const {
+    // 128 boxes: a tight outline of a framed mesh's image for a few microseconds of projection a view
+    std::call_once(clusters_once_, [this] { clusters_ = face_clusters(vertices_, faces_, 128); });
+    return clusters_;
+}
+
 TopLevel::TopLevel(const std::vector<std::shared_ptr<MeshBVH>>& meshes, const ParamSet& params,
                    const std::vector<double>& pivots)
     : meshes_(meshes), device_(Device::shared()) {

@@ -12,6 +12,7 @@
 #include <string>
 #include <vector>
 
+#include "face_clusters.h"
 #include "linalg.h"
 #include "mesh_edges.h"
 #include "params.h"
@@ -70,6 +71,8 @@ class MeshBVH {
     const std::vector<double>& vertices() const { return vertices_; }
     // Edges and their faces; built on first use (only the boundary terms need them).
     const MeshEdges& edges() const;
+    // Boxes around clusters of its faces (rest frame); built on first use.
+    const std::vector<Box>& clusters() const;
     const std::shared_ptr<Device>& device() const { return device_; }
     // BVHs alive in the process (leak checks).
     static int64_t live_count();
@@ -82,6 +85,8 @@ class MeshBVH {
     std::vector<double> unit_normals_;
     mutable std::once_flag edges_once_;
     mutable MeshEdges edges_;
+    mutable std::once_flag clusters_once_;
+    mutable std::vector<Box> clusters_;
 };
 
 // The scene of one render call: the meshes placed by their current poses.

@@ -184,6 +184,20 @@ Integrator::Integrator(const MeshList& meshes, const Settings& settings, const s
     : meshes_(meshes), s_(settings), p_(params), look_(look), band_px_(settings.filter.band()),
       band_rows_(band_rows(settings, band_px_)) {
     for (const ParamSet& p : p_) tops_.emplace_back(new TopLevel(meshes, p, settings.pivots));
+    for (size_t b = 0; b < p_.size(); ++b) {
+        const ParamSet& p = p_[b];
+        std::vector<Box> world;  // the meshes' cluster boxes placed by this element's poses
+        for (size_t m = 0; m < meshes.size(); ++m) {
+            const Mat3 R = p.mesh_R(static_cast<int>(m));
+            const Vec3 pivot = ParamSet::load_vec(&s_.pivots[3 * m]), t = p.mesh_t(static_cast<int>(m));
+            for (const Box& r : meshes[m]->clusters()) world.push_back(placed_box(r, R, pivot, t));
+        }
+        for (int v = 0; v < p.num_views; ++v) {
+            const SampleContext c = context(static_cast<int>(b), v);
+            reach_.emplace_back(c.intr, c.Rc, c.tc, band_px_);
+            for (const Box& w : world) reach_.back().add(w);
+        }
+    }
 }
 
 int Integrator::num_bands() const {
@@ -321,16 +335,25 @@ template <bool kStoreDensity, class Consume, class Miss>
 void Integrator::trace_band(const Task& t, Consume&& consume, Miss&& miss) const {
     PacketScratch scratch;
     prime_primary_packet(context(t.b, t.v), scratch.rh);
-    for_each_packet(t.band, [&](const int* valid, const double* us, const double* vs) {
+    for_each_packet(t, [&](const int* valid, const double* us, const double* vs) {
         trace_packet<kStoreDensity>(t, valid, us, vs, scratch, consume, miss);
     });
 }
 
 template <class PacketFn>
-void Integrator::for_each_packet(int band, PacketFn&& fn) const {
+void Integrator::for_each_packet(const Task& t, PacketFn&& fn) const {
+    // Only the packets with a sample where the scene can be hit are traced; the others could
+    // only miss. Whole packets are skipped, so a traced packet holds the same rays, and gives
+    // the same hits, as it would without this.
+    const ScreenReach& reach = reach_[t.b * p_[t.b].num_views + t.v];
+    auto trace = [&](const int* valid, const double* us, const double* vs) {
+        bool inside = false;
+        for (int i = 0; i < 16; ++i) inside |= valid[i] && reach.contains(us[i], vs[i]);
+        if (inside) fn(valid, us, vs);
+    };
     const int b = band_px_;
     const int x0 = -b, x1 = s_.width + b;
-    const int y0 = -b + band * band_rows_;
+    const int y0 = -b + t.band * band_rows_;
     const int y1 = std::min(y0 + band_rows_, s_.height + b);
     const uint64_t ext_w = static_cast<uint64_t>(x1 - x0);
     alignas(64) int valid[16];
@@ -339,9 +362,12 @@ void Integrator::for_each_packet(int band, PacketFn&& fn) const {
     if (s_.spp >= 16) {
         // a pixel's own samples together, 16 to a packet: the most coherent rays (small images
         // especially, where a 4x4 block of pixels spans a wide cone)
+        // a pixel out of reach starts and ends its packets when spp is a multiple of 16: skipped whole
+        const bool whole_packets = s_.spp % 16 == 0;
         int lanes = 0;
         for (int py = y0; py < y1; ++py)
             for (int px = x0; px < x1; ++px) {
+                if (whole_packets && !reach.may_reach(px, py, px, py)) continue;
                 const PixelShift shift = pixel_shift(s_.seed, key(px, py));
                 for (int s = 0; s < s_.spp;) {
                     const int n = std::min(16 - lanes, s_.spp - s);
@@ -354,14 +380,14 @@ void Integrator::for_each_packet(int band, PacketFn&& fn) const {
                     s += n;
                     lanes += n;
                     if (lanes == 16) {
-                        fn(valid, us, vs);
+                        trace(valid, us, vs);
                         lanes = 0;
                     }
                 }
             }
         if (lanes) {
             for (int i = lanes; i < 16; ++i) valid[i] = 0;
-            fn(valid, us, vs);
+            trace(valid, us, vs);
         }
         return;
     }
@@ -369,6 +395,7 @@ void Integrator::for_each_packet(int band, PacketFn&& fn) const {
     PixelShift shifts[16];
     for (int by = y0; by < y1; by += kPacket) {
         for (int bx = x0; bx < x1; bx += kPacket) {
+            if (!reach.may_reach(bx, by, bx + kPacket - 1, by + kPacket - 1)) continue;  // all its packets
             for (int i = 0; i < 16; ++i) {
                 const int px = bx + i % kPacket, py = by + i / kPacket;
                 valid[i] = (px < x1 && py < y1) ? -1 : 0;
@@ -381,7 +408,7 @@ void Integrator::for_each_packet(int band, PacketFn&& fn) const {
                     us[i] = bx + i % kPacket + ox;
                     vs[i] = by + i / kPacket + oy;
                 }
-                fn(valid, us, vs);
+                trace(valid, us, vs);
             }
         }
     }
@@ -434,7 +461,8 @@ void Integrator::task_hits(int k, const SampleCache* cache, const Guides& guides
 void Integrator::image(const Poll& poll, SampleCache* keep, ImageOut out) const {
     const double w = 1.0 / s_.spp;
     const int C = s_.channels.count, W = s_.width, H = s_.height;
-    // ids: the mesh and face of each pixel's sample nearest its centre (-1: a miss)
+    // ids: the mesh and face of each pixel's sample nearest its centre (-1: a miss; a pixel out
+    // of the scene's reach, whose samples are not traced, keeps the -1 all its misses would give)
     std::vector<float> nearest;
     if (out.ids) {
         nearest.assign(static_cast<size_t>(p_.size()) * p_[0].num_views * W * H, INFINITY);
@@ -639,7 +667,7 @@ int64_t Integrator::rays_only(const Poll& poll) const {
             ctx.flags = RTC_INTERSECT_CONTEXT_FLAG_COHERENT;
             RTCRayHit16 rh;
             prime_primary_packet(c, rh);
-            for_each_packet(t.band, [&](const int* valid, const double* us, const double* vs) {
+            for_each_packet(t, [&](const int* valid, const double* us, const double* vs) {
                 Vec3 dirs[16];
                 make_primary_packet(c, us, vs, rh, dirs);
                 for (int i = 0; i < 16; ++i) counts[k] += valid[i] ? 1 : 0;

@@ -17,6 +17,7 @@
 #include "parallel.h"
 #include "sample_cache.h"
 #include "sample_eval.h"
+#include "screen_bounds.h"
 
 namespace tigd {
 
@@ -74,11 +75,14 @@ class Integrator {
     };
     Task task(int k) const;
     SampleContext context(int b, int v) const { return SampleContext(s_, p_[b], look_, meshes_, v); }
-    // kStoreDensity: also compute each hit's log J_A0 (only stored records need it)
+    // consume(hit, u, v, traced) per hit, miss(lane, u, v) per traced sample that hit nothing
+    // (samples out of the scene's reach are not traced). kStoreDensity: also compute each
+    // hit's log J_A0 (only stored records need it)
     template <bool kStoreDensity, class Consume, class Miss>
     void trace_band(const Task& t, Consume&& consume, Miss&& miss) const;
+    // fn(valid, us, vs) per packet of 16 samples of task t that can hit anything (see reach_)
     template <class PacketFn>
-    void for_each_packet(int band, PacketFn&& fn) const;  // fn(valid, us, vs) per packet of 16 samples
+    void for_each_packet(const Task& t, PacketFn&& fn) const;
     template <bool kStoreDensity, class Consume, class Miss>
     void trace_packet(const Task& t, const int* valid, const double* us, const double* vs, PacketScratch& scratch,
                       Consume&& consume, Miss&& miss) const;
@@ -105,6 +109,7 @@ class Integrator {
     std::vector<ParamSet> p_;
     const Appearance& look_;
     std::vector<std::unique_ptr<TopLevel>> tops_;  // one per batch element
+    std::vector<ScreenReach> reach_;  // per element and view: where camera samples can hit anything
     int band_px_;  // pixels of margin outside the image
     int band_rows_;  // rows of samples per task (integrator.cpp: band_rows)
 };
