@@ -102,7 +102,8 @@ def fandisk_scene(size=256, lib=None):
 
 def our_rays_only(meshes, cam, lights, spp):
     """A callable tracing exactly the primary and shadow rays of a render (same samples, same
-    packets, torchigd's own instance scene and band) with nothing else: what our layout costs."""
+    packets, torchigd's own instance scene and band, the same packets out of the scene's reach
+    left out) with nothing else: what our layout costs. It returns the number of rays traced."""
     from torchigd import _op
     from torchigd.params import resolve
     from torchigd.rendering import _cameras, _config

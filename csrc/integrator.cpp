@@ -651,7 +651,8 @@ std::vector<std::vector<HitRecord>> Integrator::records(const Poll& poll,
 }
 
 int64_t Integrator::rays_only(const Poll& poll) const {
-    // The rays of trace_packet, with shadow rays sent from the hit (org + t dir)
+    // The rays of trace_packet (for_each_packet: the same packets out of reach left out), with
+    // shadow rays sent from the hit (org + t dir)
     // where the face looks toward the light; nothing else.
     const int n = num_tasks();
     std::vector<int64_t> counts(n, 0);
