@@ -187,11 +187,8 @@ Integrator::Integrator(const MeshList& meshes, const Settings& settings, const s
     for (size_t b = 0; b < p_.size(); ++b) {
         const ParamSet& p = p_[b];
         std::vector<Box> world;  // the meshes' cluster boxes placed by this element's poses
-        for (size_t m = 0; m < meshes.size(); ++m) {
-            const Mat3 R = p.mesh_R(static_cast<int>(m));
-            const Vec3 pivot = ParamSet::load_vec(&s_.pivots[3 * m]), t = p.mesh_t(static_cast<int>(m));
-            for (const Box& r : meshes[m]->clusters()) world.push_back(placed_box(r, R, pivot, t));
-        }
+        for (size_t m = 0; m < meshes.size(); ++m)
+            for (const Box& r : meshes[m]->clusters()) world.push_back(placed_box(r, s_, p, static_cast<int>(m)));
         for (int v = 0; v < p.num_views; ++v) {
             const SampleContext c = context(static_cast<int>(b), v);
             reach_.emplace_back(c.intr, c.Rc, c.tc, band_px_);

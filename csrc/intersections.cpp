@@ -13,11 +13,6 @@ struct Tri {
     uint32_t face;
 };
 
-Vec3 world_point(const Settings& s, const ParamSet& p, int m, const Vec3& x) {
-    const Vec3 pivot = ParamSet::load_vec(&s.pivots[3 * m]);
-    return mul(p.mesh_R(m), x - pivot) + pivot + p.mesh_t(m);
-}
-
 bool boxes_overlap(const Vec3& alo, const Vec3& ahi, const Vec3& blo, const Vec3& bhi) {
     for (int k = 0; k < 3; ++k)
         if (ahi[k] < blo[k] || bhi[k] < alo[k]) return false;

@@ -144,6 +144,12 @@ struct Settings {
     }
 };
 
+// Rest-frame point x of mesh m placed by its pose: R (x - pivot) + pivot + t.
+inline Vec3 world_point(const Settings& s, const ParamSet& p, int m, const Vec3& x) {
+    const Vec3 pivot = ParamSet::load_vec(&s.pivots[3 * m]);
+    return mul(p.mesh_R(m), x - pivot) + pivot + p.mesh_t(m);
+}
+
 // What the backward and shade() need of one traced sample that hit a mesh.
 // Samples that hit nothing contribute (background - background) = 0 and are
 // not recorded (the background is a control variate, see integrator.cpp).

@@ -12,8 +12,22 @@
 #include "camera.h"
 #include "face_clusters.h"
 #include "linalg.h"
+#include "params.h"
 
 namespace tigd {
+
+// The world box around rest box b of mesh m placed by its pose (its 8 corners').
+inline Box placed_box(const Box& b, const Settings& s, const ParamSet& p, int m) {
+    Box out{{INFINITY, INFINITY, INFINITY}, {-INFINITY, -INFINITY, -INFINITY}};
+    for (int c = 0; c < 8; ++c) {
+        const Vec3 w = world_point(s, p, m, {c & 1 ? b.hi.x : b.lo.x, c & 2 ? b.hi.y : b.lo.y, c & 4 ? b.hi.z : b.lo.z});
+        for (int a = 0; a < 3; ++a) {
+            out.lo[a] = std::min(out.lo[a], w[a]);
+            out.hi[a] = std::max(out.hi[a], w[a]);
+        }
+    }
+    return out;
+}
 
 class ScreenReach {
   public:

@@ -1,6 +1,6 @@
-"""Camera packets out of the scene's reach are not traced (csrc/screen_bounds.h): the projection
-of the scene's world box, widened, bounds where a camera sample can hit anything. What it leaves
-out must be only samples that would have missed, at every scale and placement."""
+"""Camera packets out of the scene's reach are not traced (csrc/screen_bounds.h): the projections
+of the meshes' face-cluster boxes, widened, bound where a camera sample can hit anything. What
+they leave out must be only samples that would have missed, at every scale and placement."""
 import os
 import sys
 
