@@ -259,6 +259,57 @@ def test_a_param_changed_in_place_before_the_backward_raises():
         img.sum().backward()
 
 
+
+def test_a_render_loop_reuses_only_torchigds_own_constants_and_checks_every_user_value():
+    """From the second call of a loop on, a kernel call converts and checks only the inputs that are
+    not the scene's own unchanged constants (_op._Call.with_inputs). A user's tensor is checked on
+    every call: it can change without a version bump (through .data), and NaN must still raise."""
+    mesh, cam, lights = _scene(8)
+    checked = []
+    check = _op._Call._check
+
+    def spy(self, keys=_op.TENSORS):
+        checked.append(tuple(keys))
+        return check(self, keys)
+
+    t = torch.zeros(3, requires_grad=True)
+    albedo = torch.full((1, 1, 3), 0.5, dtype=F64)  # already the kernels' layout: passed on as this tensor
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(_op._Call, "_check", spy)
+        for _ in range(3):
+            torchigd.render(mesh, cam, {"translation": t, "albedo": albedo}, lights=lights, spp=1)
+    # the rotation is the scene's own (no params["rotation"]): checked once; the user's values every call
+    assert checked[0] == _op.TENSORS and checked[1] == checked[2] == ("t", "albedo"), checked
+    image = torchigd.render(mesh, cam, {"translation": t, "albedo": albedo}, lights=lights, spp=1)
+    albedo.data[0, 0, 1] = float("nan")  # no version bump
+    with pytest.raises(ValueError, match="albedo"):
+        torchigd.render(mesh, cam, {"translation": t, "albedo": albedo}, lights=lights, spp=1)
+    with pytest.raises(ValueError, match="translation"):
+        torchigd.render(mesh, cam, {"translation": t.detach() + float("inf")}, lights=lights, spp=1)
+    albedo.data[0, 0, 1] = 0.5
+    assert torch.equal(torchigd.render(mesh, cam, {"translation": t, "albedo": albedo}, lights=lights, spp=1), image)
+
+
+def test_a_meshs_kept_look_follows_its_arrays():
+    """A mesh keeps the kernels' Look of its own arrays from call to call; a texture assigned since
+    renders as a mesh made with it does."""
+    quad_v = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], float)
+    quad_f = np.array([[0, 1, 2], [0, 2, 3]])
+    uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float)
+    red, blue = np.zeros((4, 4, 3)), np.zeros((4, 4, 3))
+    red[..., 0], blue[..., 2] = 0.8, 0.6
+    cam = torchigd.Camera.look_at((0, 0, 3), (0, 0, 0), fov=40, width=8, height=8)
+    lights = [torchigd.PointLight((0, 0, 3), 20.0)]
+    mesh = torchigd.Mesh(quad_v, quad_f, uv=uv, texture=red)
+    t = torch.zeros(3, requires_grad=True)
+    first = torchigd.render(mesh, cam, {"translation": t}, lights=lights, spp=2)
+    assert torch.equal(torchigd.render(mesh, cam, {"translation": t}, lights=lights, spp=2), first)
+    mesh.texture = blue
+    changed = torchigd.render(mesh, cam, {"translation": t}, lights=lights, spp=2)
+    expected = torchigd.render(torchigd.Mesh(quad_v, quad_f, uv=uv, texture=blue), cam, {"translation": t},
+                               lights=lights, spp=2)
+    assert torch.equal(changed, expected) and not torch.equal(changed, first)
+
 # ---- 5. explain and render decide the same way ---------------------------------------------------------------
 
 def test_explain_reports_what_render_computes(monkeypatch):

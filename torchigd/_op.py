@@ -184,20 +184,36 @@ def _f64(x: Tensor) -> Tensor:
 
 # ---- the kernels' work, on concrete tensors ---------------------------------------------------------
 
+@functools.lru_cache(maxsize=256)
+def _key_bounds(k: str, shape: tuple):
+    """The lowest and highest each value of TENSORS array k (of this shape) may be, flat (_BOUNDS,
+    _NON_NEGATIVE, focal lengths > 0; finite elsewhere)."""
+    n = int(np.prod(shape))
+    limit = _BOUNDS.get(k, np.finfo(np.float64).max)  # the largest finite value: inf fails
+    low = np.full(shape, 0.0 if k in _NON_NEGATIVE else -limit)
+    if k == "intr":
+        low[..., :2] = np.nextafter(0.0, 1.0)  # focal lengths: positive
+    return low.reshape(n), np.full(n, limit)
+
+
 @functools.lru_cache(maxsize=64)
-def _check_bounds(shapes: tuple):
-    """Per value of the TENSORS arrays (of these shapes) laid end to end, the lowest and highest
-    it may be (_BOUNDS, _NON_NEGATIVE, focal lengths > 0; finite elsewhere): _Call._check in one pass."""
-    lo, hi = [], []
-    for k, shape in zip(TENSORS, shapes):
-        n = int(np.prod(shape))
-        limit = _BOUNDS.get(k, np.finfo(np.float64).max)  # the largest finite value: inf fails
-        low = np.full(shape, 0.0 if k in _NON_NEGATIVE else -limit)
-        if k == "intr":
-            low[..., :2] = np.nextafter(0.0, 1.0)  # focal lengths: positive
-        lo.append(low.reshape(n))
-        hi.append(np.full(n, limit))
-    return np.concatenate(lo), np.concatenate(hi)
+def _check_bounds(keys: tuple, shapes: tuple):
+    """_key_bounds of these TENSORS keys (of these shapes) laid end to end: _Call._check in one pass;
+    also as (lowest, highest) pairs of Python floats when they are few (see _Call._check)."""
+    parts = [_key_bounds(k, shape) for k, shape in zip(keys, shapes)]
+    lo, hi = np.concatenate([lo for lo, _ in parts]), np.concatenate([hi for _, hi in parts])
+    return lo, hi, (list(zip(lo.tolist(), hi.tolist())) if lo.size <= _FEW_VALUES else None)
+
+
+# At most this many values (a pose's R and t are 12) are checked as Python floats: numpy's calls on a
+# few values cost more, and the more right after a render has evicted the interpreter's caches.
+_FEW_VALUES = 64
+
+
+def _sources(tensors) -> tuple:
+    """Per input, (the tensor, its version) where it is a scene constant of torchigd's own (whose
+    conversion and checks a later call on the same tensor may reuse: _Call.with_inputs), else (None, 0)."""
+    return tuple((x, x._version) if getattr(x, "_torchigd_constant", False) else (None, 0) for x in tensors)
 
 
 class _Call:
@@ -221,16 +237,22 @@ class _Call:
         self.needs = needs  # per input (TENSORS, textures, vcolors): whether its gradient is wanted
         self.moving = moving  # resolved keys differentiated (the boundary terms' decision)
         self._arrays = {k: v.numpy() for k, v in self.values.items()}
+        self._sources = _sources(tensors)
         if check:  # the backward and jvp take the forward's saved tensors, checked when it ran
             self._check()
 
-    def _check(self):
+    def _check(self, keys=TENSORS):
         """Values are checked here, once, where they are concrete (also under torch.compile and vmap):
-        all arrays in one pass, and one by one (for the message) only when something is wrong."""
-        arrays = [self._arrays[k] for k in TENSORS]
-        lo, hi = _check_bounds(tuple(a.shape for a in arrays))
-        flat = np.concatenate([a.reshape(-1) for a in arrays])
-        if not ((flat >= lo).all() and (flat <= hi).all()):  # NaN fails both
+        the arrays of `keys` in one pass, and one by one (for the message) only when something is wrong."""
+        arrays = [self._arrays[k] for k in keys]
+        lo, hi, pairs = _check_bounds(tuple(keys), tuple(a.shape for a in arrays))
+        if pairs is not None:
+            values = [v for a in arrays for v in a.ravel().tolist()]
+            ok = all(low <= v <= high for v, (low, high) in zip(values, pairs))  # NaN fails
+        else:
+            flat = np.concatenate([a.reshape(-1) for a in arrays])
+            ok = (flat >= lo).all() and (flat <= hi).all()  # NaN fails both
+        if not ok:
             self._check_each()
         for name, arrays in (("params['texture']", self.textures), ("params['vertex_colors']", self.vcolors)):
             for m, a in enumerate(arrays):
@@ -260,6 +282,28 @@ class _Call:
         one = object.__new__(_Call)
         one.__dict__.update(self.__dict__, **fields)
         return one
+
+    def with_inputs(self, config: Config, seed: int, tensors):
+        """This call for the same config with other TENSORS inputs and no textures or vertex colours of
+        params (those of the meshes): the inputs that are this call's own tensors, unmodified since
+        (the scene's constants, in a render loop), keep their conversion and checks; the others are
+        converted and checked. None when this call had params' textures or vertex colours."""
+        if any(x is not None for x in self.textures + self.vcolors):
+            return None
+        from .scene import mesh_by_uid
+
+        values, arrays, fresh = dict(self.values), dict(self._arrays), []
+        for k, x, (source, version) in zip(TENSORS, tensors, self._sources):
+            if x is not source or x._version != version:
+                values[k] = _f64(x)
+                arrays[k] = values[k].numpy()
+                fresh.append(k)
+        call = self._replaced(config=config, seed=seed, meshes=[mesh_by_uid(u) for u in config.mesh_ids],
+                              values=values, _arrays=arrays, _sources=_sources(tensors), needs=None, moving=None,
+                              _looks={})
+        if fresh:
+            call._check(tuple(fresh))
+        return call
 
     def with_needs(self, needs) -> "_Call":
         """The same call for a backward that wants the gradients of `needs` (the forward's, reused)."""
@@ -299,9 +343,19 @@ class _Call:
             if isinstance(vc, Tensor):
                 vc = vc.numpy()
             need_t, need_v = (bool(wanted[m]), bool(wanted[M + m])) if wanted else (False, False)
-            out.append(T.Look(corner_uv=mesh.corner_uv, corner_normal=mesh.corner_normals, face_color=mesh.face_colors,
-                              vertex_color=vc, texture=tex if mesh.corner_uv is not None else None,
-                              nearest=mesh.texture_filter == "nearest", grad_texture=need_t, grad_vertex_color=need_v))
+            arrays = (mesh.corner_uv, mesh.corner_normals, mesh.face_colors, vc,
+                      tex if mesh.corner_uv is not None else None)
+            kept = mesh.__dict__.get("_look_kept")  # the last Look of this mesh's own arrays
+            if kept is not None and kept[1] == (mesh.texture_filter, need_t, need_v) and \
+                    all(a is b for a, b in zip(kept[0], arrays)):
+                out.append(kept[2])
+                continue
+            look = T.Look(corner_uv=arrays[0], corner_normal=arrays[1], face_color=arrays[2], vertex_color=arrays[3],
+                          texture=arrays[4], nearest=mesh.texture_filter == "nearest", grad_texture=need_t,
+                          grad_vertex_color=need_v)
+            if self.textures[m] is None and self.vcolors[m] is None:  # the mesh's own: kept on it, for its life
+                mesh.__dict__["_look_kept"] = (arrays, (mesh.texture_filter, need_t, need_v), look)
+            out.append(look)
         return out
 
     def settings(self, boundary: bool):
@@ -434,10 +488,25 @@ def background_only(img: Tensor):
     return of[1] if of is not None and of[0] == img.data_ptr() else None
 
 
+# The last eager call per config, without its meshes (what is kept must not outlive them): a render
+# loop passes the scene's constants (the same tensors) beside new poses, whose conversion alone is new.
+_calls_kept: dict = {}
+
+
 def _eager_call(config: Config, seed: int, inputs) -> _Call:
     """The kernel call on the flat inputs (TENSORS, then textures and vertex colours per mesh)."""
     n, M = len(TENSORS), len(config.mesh_ids)
-    return _Call(config, seed, inputs[:n], inputs[n:n + M], inputs[n + M:])
+    kept = _calls_kept.get(config)
+    if kept is not None and not any(x.numel() for x in inputs[n:]):
+        call = kept.with_inputs(config, seed, inputs[:n])
+        if call is not None:
+            _calls_kept[config] = call._replaced(meshes=None, _looks={})
+            return call
+    call = _Call(config, seed, inputs[:n], inputs[n:n + M], inputs[n + M:])
+    if len(_calls_kept) >= 16:  # bounded: a long session's configs come and go
+        _calls_kept.clear()
+    _calls_kept[config] = call._replaced(meshes=None, _looks={})
+    return call
 
 
 def _eager_forward(config: Config, seed: int, keep: bool, inputs, kept=None):
@@ -470,6 +539,18 @@ def _as_f64_numpy(t: Tensor) -> np.ndarray:
     return np.ascontiguousarray(t.to(F64).numpy())
 
 
+# The largest finite value of each image dtype (torch.finfo per call costs more than the check it serves).
+_DTYPE_MAX = {d: torch.finfo(d).max for d in (torch.float16, torch.bfloat16, torch.float32, F64)}
+
+
+def _overflowing(grads: dict, keys: list, limit: float):
+    """The first of `keys` whose gradient has a NaN or a value beyond +-limit, else None. The arrays
+    are a few values each in a pose fit, where a loop over Python floats costs less than numpy's calls."""
+    if sum(grads[k].size for k in keys) > 256:
+        return next((k for k in keys if not np.abs(grads[k]).max() <= limit), None)  # NaN fails
+    return next((k for k in keys if not all(abs(v) <= limit for v in grads[k].ravel().tolist())), None)
+
+
 def _backward_impl(call: _Call, grad: Tensor, token: int, release: bool = True, wanted_only: bool = False):
     """The gradient of each input (TENSORS, textures, vertex colours); `wanted_only`: None for the inputs
     call.needs does not want (the eager backward, which returns None for them anyway), not a tensor."""
@@ -488,10 +569,9 @@ def _backward_impl(call: _Call, grad: Tensor, token: int, release: bool = True, 
                                                   _cache(token))
         if release:
             _release(token)
-    limit = torch.finfo(out_dtype(call.config)).max
     wanted = [k for i, k in enumerate(TENSORS) if (call.needs is None or call.needs[i]) and grads[k].size]
-    if wanted and not np.abs(np.concatenate([grads[k].reshape(-1) for k in wanted])).max() <= limit:  # NaN fails
-        k = next(k for k in wanted if not np.abs(grads[k]).max() <= limit)
+    k = _overflowing(grads, wanted, _DTYPE_MAX[out_dtype(call.config)])
+    if k is not None:
         raise ValueError(f"{SOURCE[k]}: its gradient (largest |value| {float(np.abs(grads[k]).max()):.3g}) overflows "
                          f"{call.config.out_dtype}; use float64 params or a smaller loss scale")
     want = [True] * (len(TENSORS) + 2 * len(call.meshes)) if call.needs is None or not wanted_only else call.needs

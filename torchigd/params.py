@@ -313,19 +313,30 @@ class _SceneConstants:
     unposed: dict = field(default_factory=dict, compare=False)
 
 
+def _internal(x: torch.Tensor) -> torch.Tensor:
+    """x, marked as a tensor of torchigd's own that nothing writes to (a scene constant, never handed
+    to the user): a kernel call may reuse its conversion and checks from the call before
+    (_op._Call.with_inputs). A user's tensor can change without a version bump (through .data)."""
+    x._torchigd_constant = True
+    return x
+
+
 def _stack_constants(meshes, lights, cameras) -> _SceneConstants:
     M = len(meshes)
 
     def none():  # no lights: an empty tensor each (autograd.Function inputs must be distinct)
         return torch.zeros(1, 0, 3, dtype=F64)
 
-    return _SceneConstants(
+    made = _SceneConstants(
         torch.zeros(1, M, 3, dtype=F64), torch.eye(3, dtype=F64).expand(1, M, 3, 3),
         torch.stack([m._albedo_t for m in meshes])[None],
         torch.stack([l._t[0] for l in lights])[None] if lights else none(),
         torch.stack([l._t[1] for l in lights])[None] if lights else none(),
         torch.stack([c._t[0] for c in cameras])[None], torch.stack([c._t[1] for c in cameras])[None],
         torch.stack([c._t[2] for c in cameras])[None])
+    for f in ("t", "R", "albedo", "light_vec", "light_I", "cam_R", "cam_t", "intr"):
+        _internal(getattr(made, f))
+    return made
 
 
 # The same scene in a render loop stacks the same constants: they are kept per scene (its objects
@@ -467,7 +478,9 @@ def _resolve(params, meshes, lights, cameras, background, direct=False):
         if b != B:
             other = next(o for o, ob in sizes.items() if ob == B)
             raise ValueError(f"params[{k!r}]: batch size {b} differs from the batch size {B} of params[{other!r}]")
-    bg = bg.to(device="cpu", dtype=F64).reshape(1, -1)  # (1, 1) or (1, 3); a tensor's is this call's (never kept)
+    bg = bg.to(device="cpu", dtype=F64).reshape(1, -1).expand(B, 3).contiguous()  # a tensor's: this call's alone
+    if not isinstance(background, torch.Tensor):
+        _internal(bg)
     layout = _Layout(tuple(point), tuple(directional), forms, B, dtype, device, bg)
     return _assemble(layout, values, lists, textures, vcolors, meshes, lights, cameras, direct), layout
 
@@ -483,7 +496,7 @@ class _Layout:
     B: int
     dtype: torch.dtype
     device: torch.device
-    bg: torch.Tensor     # the background, float64 (1, 1) or (1, 3)
+    bg: torch.Tensor     # the background, float64 (B, 3)
 
 
 # The poses a node may take as the user gave them (Resolved.direct), by their index in Resolved.tensors.
@@ -581,7 +594,7 @@ def _assemble(layout: _Layout, values, lists, textures, vcolors, meshes, lights,
         principal = batched(items["camera_principal"], (V, 2)) if "camera_principal" in items else \
             intr[..., 2:].expand(B, V, 2)
         intr = torch.cat([focal, principal], -1)
-    background = layout.bg.expand(B, 3)
+    background = layout.bg
     mesh_grad = tuple(any(rows[m] for rows in mesh_rows) for m in range(M))
     tensors = [R, t, albedo, vec, light_I, cam_R, cam_t, intr, background]
     def given(x):  # an empty tensor each (autograd.Function inputs must be distinct) where the mesh's own is used

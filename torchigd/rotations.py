@@ -72,11 +72,11 @@ def matrix_to_axis_angle(R: torch.Tensor) -> torch.Tensor:
 def _rodrigues_kernel(w, shape):
     """R (*shape[:-1], 3, 3) and dR/dw (..., 3, 3, 3) of a CPU tensor w reshaped to `shape` (..., 3), by
     the C++ kernel (csrc/rotation.h: the coefficients and series of axis_angle_to_matrix) in float64."""
-    from . import _tracer
+    from ._op import _tracer  # (lru-cached: an import statement per call costs more, after a render)
 
-    R, J = _tracer.rodrigues(w.detach().numpy())  # float32 is widened exactly by the binding (forcecast)
+    R, J = _tracer().rodrigues(w.detach().numpy())  # float32 is widened exactly by the binding (forcecast)
     lead = tuple(shape[:-1])
-    return torch.from_numpy(R).reshape(lead + (3, 3)), torch.from_numpy(J).reshape(lead + (3, 3, 3))
+    return torch.from_numpy(R.reshape(lead + (3, 3))), torch.from_numpy(J.reshape(lead + (3, 3, 3)))
 
 
 def _rodrigues_vjp(J, grad_R):

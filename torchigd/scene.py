@@ -263,7 +263,8 @@ class Mesh:
 
     def __getstate__(self):
         state = dict(self.__dict__)
-        for k in ("_bvh", "_lock", "_uid", "_texture32", "_texture32_of"):  # the float32 copy is remade on use
+        # the float32 copy and the kernels' Look are remade on use
+        for k in ("_bvh", "_lock", "_uid", "_texture32", "_texture32_of", "_look_kept"):
             state.pop(k, None)
         state["_plane"] = False
         return state
