@@ -205,8 +205,9 @@ def _check_bounds(keys: tuple, shapes: tuple):
     return lo, hi, (list(zip(lo.tolist(), hi.tolist())) if lo.size <= _FEW_VALUES else None)
 
 
-# At most this many values (a pose's R and t are 12) are checked as Python floats: numpy's calls on a
-# few values cost more, and the more right after a render has evicted the interpreter's caches.
+# At most this many values (a pose's R and t are 12) are checked as Python floats (_Call._check, the
+# gradients' _overflowing): numpy's calls on a few values cost more, and the more right after a render
+# has evicted the interpreter's caches.
 _FEW_VALUES = 64
 
 
@@ -237,7 +238,6 @@ class _Call:
         self.needs = needs  # per input (TENSORS, textures, vcolors): whether its gradient is wanted
         self.moving = moving  # resolved keys differentiated (the boundary terms' decision)
         self._arrays = {k: v.numpy() for k, v in self.values.items()}
-        self._sources = _sources(tensors)
         if check:  # the backward and jvp take the forward's saved tensors, checked when it ran
             self._check()
 
@@ -283,24 +283,21 @@ class _Call:
         one.__dict__.update(self.__dict__, **fields)
         return one
 
-    def with_inputs(self, config: Config, seed: int, tensors):
-        """This call for the same config with other TENSORS inputs and no textures or vertex colours of
-        params (those of the meshes): the inputs that are this call's own tensors, unmodified since
-        (the scene's constants, in a render loop), keep their conversion and checks; the others are
-        converted and checked. None when this call had params' textures or vertex colours."""
-        if any(x is not None for x in self.textures + self.vcolors):
-            return None
+    def with_inputs(self, sources: tuple, config: Config, seed: int, tensors) -> "_Call":
+        """This kept call (_eager_call: made without params' textures or vertex colours) for the same
+        config with other TENSORS inputs and none of those either: the inputs that are its `sources`
+        (_sources of its inputs), unmodified since (the scene's constants, in a render loop), keep
+        their conversion and checks; the others are converted and checked."""
         from .scene import mesh_by_uid
 
         values, arrays, fresh = dict(self.values), dict(self._arrays), []
-        for k, x, (source, version) in zip(TENSORS, tensors, self._sources):
+        for k, x, (source, version) in zip(TENSORS, tensors, sources):
             if x is not source or x._version != version:
                 values[k] = _f64(x)
                 arrays[k] = values[k].numpy()
                 fresh.append(k)
         call = self._replaced(config=config, seed=seed, meshes=[mesh_by_uid(u) for u in config.mesh_ids],
-                              values=values, _arrays=arrays, _sources=_sources(tensors), needs=None, moving=None,
-                              _looks={})
+                              values=values, _arrays=arrays, needs=None, moving=None, _looks={})
         if fresh:
             call._check(tuple(fresh))
         return call
@@ -488,24 +485,26 @@ def background_only(img: Tensor):
     return of[1] if of is not None and of[0] == img.data_ptr() else None
 
 
-# The last eager call per config, without its meshes (what is kept must not outlive them): a render
-# loop passes the scene's constants (the same tensors) beside new poses, whose conversion alone is new.
+# (The last eager call, the _sources of its inputs) per config, for calls without params' textures or
+# vertex colours, kept without its meshes and Looks (what is kept must not outlive them, nor hold a
+# learned texture): a render loop passes the scene's constants (the same tensors) beside new poses,
+# whose conversion alone is new.
 _calls_kept: dict = {}
 
 
 def _eager_call(config: Config, seed: int, inputs) -> _Call:
     """The kernel call on the flat inputs (TENSORS, then textures and vertex colours per mesh)."""
     n, M = len(TENSORS), len(config.mesh_ids)
+    if any(x.numel() for x in inputs[n:]):  # params' textures or vertex colours: converted every call
+        return _Call(config, seed, inputs[:n], inputs[n:n + M], inputs[n + M:])
     kept = _calls_kept.get(config)
-    if kept is not None and not any(x.numel() for x in inputs[n:]):
-        call = kept.with_inputs(config, seed, inputs[:n])
-        if call is not None:
-            _calls_kept[config] = call._replaced(meshes=None, _looks={})
-            return call
-    call = _Call(config, seed, inputs[:n], inputs[n:n + M], inputs[n + M:])
-    if len(_calls_kept) >= 16:  # bounded: a long session's configs come and go
-        _calls_kept.clear()
-    _calls_kept[config] = call._replaced(meshes=None, _looks={})
+    if kept is not None:
+        call = kept[0].with_inputs(kept[1], config, seed, inputs[:n])
+    else:
+        call = _Call(config, seed, inputs[:n], inputs[n:n + M], inputs[n + M:])
+        if len(_calls_kept) >= 16:  # bounded: a long session's configs come and go
+            _calls_kept.clear()
+    _calls_kept[config] = (call._replaced(meshes=None, _looks={}), _sources(inputs[:n]))
     return call
 
 
@@ -546,7 +545,7 @@ _DTYPE_MAX = {d: torch.finfo(d).max for d in (torch.float16, torch.bfloat16, tor
 def _overflowing(grads: dict, keys: list, limit: float):
     """The first of `keys` whose gradient has a NaN or a value beyond +-limit, else None. The arrays
     are a few values each in a pose fit, where a loop over Python floats costs less than numpy's calls."""
-    if sum(grads[k].size for k in keys) > 256:
+    if sum(grads[k].size for k in keys) > _FEW_VALUES:
         return next((k for k in keys if not np.abs(grads[k]).max() <= limit), None)  # NaN fails
     return next((k for k in keys if not all(abs(v) <= limit for v in grads[k].ravel().tolist())), None)
 
