@@ -41,6 +41,12 @@ constexpr double kShadowOversampling = 4.0;
 // its share. Every edge keeps a positive density (samples are weighted by it),
 // so the estimate stays unbiased; only its noise moves between edges.
 constexpr double kShadowPilotFloor = 0.25;
+// An edge whose midpoint fails is tried again near both ends where that can save more
+// rays than the two tries cost (its samples at this floor less those at the second floor,
+// Settings::shadow_end_floor, exceed 2); if both fail too it gets the second floor. On the
+// benchmark meshes such edges held most of the shadow samples and almost none of those
+// that count (README, Numbers: round 13).
+constexpr double kShadowEndInset = 1e-3;  // where along the edge (from each end) the end tries are made
 // Likewise a silhouette edge near which no camera sample hit a surface deeper
 // than the edge (times 1 + kGuideMargin: the edge's own surface recedes beside it)
 // gets Settings::primary_guide_floor of its share of the primary samples (depth_guide.h).
@@ -649,11 +655,30 @@ void BoundaryTerms::guide_shadows() {
             ShadowEdgeSample probe;
             counts[i] = shadow_sample(l, static_cast<size_t>(i), 0.5, probe);
         });
+        double before = 0;
+        for (const Candidate& c : plan.cands) before += c.weight;
+        // the edges whose midpoint failed and whose samples at the floor could pay for two end tries
+        const double per_weight = before > 0 ? plan.samples / before : 0.0;
+        std::vector<int64_t> retry;
+        for (int64_t i = 0; i < n; ++i)
+            if (!counts[i] && per_weight * plan.cands[i].weight * (kShadowPilotFloor - s_.shadow_end_floor) > 2.0)
+                retry.push_back(i);
+        std::vector<char> ends(retry.size(), 0);
+        if (!retry.empty())
+            parallel_chunks(0, static_cast<int64_t>(retry.size()), s_.threads, poll_, [&](int, int64_t j) {
+                ShadowEdgeSample probe;
+                const size_t i = static_cast<size_t>(retry[j]);
+                ends[j] = shadow_sample(l, i, kShadowEndInset, probe) || shadow_sample(l, i, 1 - kShadowEndInset, probe);
+            });
+        std::vector<double> share(n, 1.0);  // of its weight, per edge
+        for (int64_t i = 0; i < n; ++i)
+            if (!counts[i]) share[i] = kShadowPilotFloor;
+        for (size_t j = 0; j < retry.size(); ++j)
+            if (!ends[j]) share[retry[j]] = s_.shadow_end_floor;
         std::vector<Candidate> cands = std::move(plan.cands);
-        double before = 0, after = 0;
+        double after = 0;
         for (int64_t i = 0; i < n; ++i) {
-            before += cands[i].weight;
-            if (!counts[i]) cands[i].weight *= kShadowPilotFloor;
+            if (share[i] < 1) cands[i].weight *= share[i];
             after += cands[i].weight;
         }
         // the same samples per unit of weight as without the pilot: edges that count keep their share

@@ -80,7 +80,7 @@ class BoundaryTerms {
     void plan_primary();
     void plan_intersections();
     void plan_shadows();
-    void guide_shadows();  // a pilot per light contour edge sets its share of the shadow samples
+    void guide_shadows();  // pilots per light contour edge (midpoint, then ends) set its share of the shadow samples
     bool make_primary(int64_t k, PrimaryEdgeSample& out) const;  // false: sample k contributes nothing
     bool make_intersection(int64_t k, IntersectionSample& out) const;
     bool make_shadow(int light, int64_t k, ShadowEdgeSample& out) const;

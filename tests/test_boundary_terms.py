@@ -177,6 +177,59 @@ def test_shadow_samples_go_where_a_shadow_boundary_is_seen():
     assert alone["shadow_kept"] > 0.1 * alone["shadow_samples"], alone  # 4 % without the pilots
 
 
+def test_shadow_edges_whose_midpoint_and_ends_miss_get_fewer_samples(kernel_constant):
+    """An edge whose pilot fails at its midpoint is tried near both ends where that can save
+    rays; if those fail too it gets a twentieth of its share, not a quarter (SHADOW_END_FLOOR;
+    0.25 turns the end tries off). A bunny alone at 128²: most of its light contour edges cast
+    onto nothing, and they lose samples while those that count keep theirs."""
+    sc = scenes.bunny_wall(128)
+    counts = {}
+    for floor in (0.25, 0.05):
+        kernel_constant("SHADOW_END_FLOOR", floor)
+        counts[floor] = torchigd.explain(sc.meshes[0], sc.cam, {"translation": torch.zeros(3)}, lights=sc.lights,
+                                         terms="shadow").edges
+    off, on = counts[0.25], counts[0.05]
+    assert on["shadow_samples"] < 0.6 * off["shadow_samples"], (on, off)
+    assert on["shadow_kept"] > 0.95 * off["shadow_kept"], (on, off)
+
+
+def _shadow_strip(size):
+    """A card lit from above casts one edge's shadow onto a small receiver that catches only the
+    stretch of that edge from 0.15 to 0.35 of its length: the pilots at its midpoint
+    and near both ends all miss, so the edge that makes the whole gradient gets the end floor."""
+    card = scenes.quad((0, 1, 0), (0.5, 0, 0), (0, 0, 0.5))
+    receiver = scenes.quad((1.0, 0, -0.5), (0.3, 0, 0), (0, 0, 0.2))  # the shadow edge crosses it at x = 1
+    cam = scenes._camera(size, eye=(1.6, 1.2, 0.4), target=(1.0, 0.0, -0.5))  # the card is out of the view
+    d = torch.zeros(2, 3, dtype=F64)
+    d[0, 0] = 1.0
+    return SimpleNamespace(meshes=[card, receiver], cam=cam, lights=[torchigd.PointLight((0.0, 2.0, 0.0), 6.0)],
+                           direction=d)
+
+
+def test_the_end_floor_keeps_the_shadow_gradient_unbiased(kernel_constant):
+    """Fails if the samples of an edge at the end floor are not weighted by its share (a fifth of
+    the gradient) or if the end tries find the receiver (the edge would keep its samples)."""
+    size = 48
+    sc = _shadow_strip(size)
+    kernel_constant("SHADOW_END_FLOOR", 0.05)
+    p = {"translation": torch.zeros(2, 3)}
+    floored = torchigd.explain(sc.meshes, sc.cam, p, lights=sc.lights, wrt="translation").edges
+    kernel_constant("SHADOW_END_FLOOR", 0.25)
+    quarter = torchigd.explain(sc.meshes, sc.cam, p, lights=sc.lights, wrt="translation").edges
+    kernel_constant("SHADOW_END_FLOOR", 0.05)
+    assert floored["shadow_samples"] < 0.25 * quarter["shadow_samples"], (floored, quarter)  # every edge floored
+    assert floored["shadow_kept"] > 0, floored
+    w = smooth_weight(size, size, seed=3)
+    args = (sc.meshes, sc.cam, sc.lights, "translation", sc.direction)
+    grads = scalar_grad(*args, w, spp=16, seeds=range(6))
+    interior = scalar_grad(*args, w, spp=16, seeds=range(2), terms="interior")
+    fds = scalar_fd(*args, 0.75 / sc.cam.fx, w, spp=64, seeds=range(100, 103))
+    ok, diff, se = agree(grads, fds)
+    print(f"shadow strip: auto {grads.mean():.1f} +- {se:.1f}, interior {interior.mean():.1f}, FD {fds.mean():.1f}")
+    assert ok, (grads, fds, diff, se)
+    assert not agree(interior, fds)[0]  # the shadow term makes the whole gradient here
+
+
 def test_primary_samples_go_where_a_surface_is_seen_behind(kernel_constant):
     """Silhouette edges near which no camera sample hit anything deeper (hidden edges, background
     behind) get a quarter of their share of the primary samples (csrc/depth_guide.h; floor 1 turns
