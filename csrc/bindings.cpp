@@ -377,7 +377,7 @@ PYBIND11_MODULE(_tracer, m) {
                          std::vector<uint8_t> mesh_grad, bool scene_grad, bool primary_edges, bool shadow_edges,
                          double edge_spp, std::vector<uint8_t> primary_meshes, std::vector<uint8_t> shadow_meshes,
                          std::vector<int> intersection_pairs, int sampler, double primary_guide_floor,
-                         double shadow_end_floor) {
+                         double edge_end_floor) {
                  Settings s;
                  s.width = width;
                  s.height = height;
@@ -403,9 +403,9 @@ PYBIND11_MODULE(_tracer, m) {
                  if (!(primary_guide_floor > 0 && primary_guide_floor <= 1))
                      throw std::invalid_argument("primary_guide_floor: in (0, 1]");
                  s.primary_guide_floor = primary_guide_floor;
-                 if (!(shadow_end_floor > 0 && shadow_end_floor <= 1))
-                     throw std::invalid_argument("shadow_end_floor: in (0, 1]");
-                 s.shadow_end_floor = shadow_end_floor;
+                 if (!(edge_end_floor > 0 && edge_end_floor <= 1))
+                     throw std::invalid_argument("edge_end_floor: in (0, 1]");
+                 s.edge_end_floor = edge_end_floor;
                  s.scene_grad = scene_grad;
                  const size_t M = s.pivots.size() / 3;
                  for (const auto* mask : {&primary_meshes, &shadow_meshes, &mesh_grad})
@@ -429,7 +429,7 @@ PYBIND11_MODULE(_tracer, m) {
              py::arg("primary_edges") = false, py::arg("shadow_edges") = false, py::arg("edge_spp") = 4.0,
              py::arg("primary_meshes") = std::vector<uint8_t>{}, py::arg("shadow_meshes") = std::vector<uint8_t>{},
              py::arg("intersection_pairs") = std::vector<int>{}, py::arg("sampler") = 0,
-             py::arg("primary_guide_floor") = 0.25, py::arg("shadow_end_floor") = 0.05)
+             py::arg("primary_guide_floor") = 0.25, py::arg("edge_end_floor") = 0.05)
         .def_property_readonly("band", [](const Settings& s) { return s.filter.band(); })
         .def_property_readonly("channels", [](const Settings& s) { return s.channels.count; });
 

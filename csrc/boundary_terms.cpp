@@ -42,11 +42,12 @@ constexpr double kShadowOversampling = 4.0;
 // so the estimate stays unbiased; only its noise moves between edges.
 constexpr double kShadowPilotFloor = 0.25;
 // An edge whose midpoint fails is tried again near both ends where that can save more
-// rays than the two tries cost (its samples at this floor less those at the second floor,
-// Settings::shadow_end_floor, exceed 2); if both fail too it gets the second floor. On the
-// benchmark meshes such edges held most of the shadow samples and almost none of those
-// that count (README, Numbers: round 13).
-constexpr double kShadowEndInset = 1e-3;  // where along the edge (from each end) the end tries are made
+// rays than the tries cost (its samples at its share less those at Settings::edge_end_floor
+// exceed the tries); if those fail too it gets the end floor. Camera contour edges are tried
+// likewise, at the midpoint first. On the benchmark meshes the edges that fail all three
+// held most of either term's samples and almost none of those that count (README, Numbers:
+// round 13).
+constexpr double kEndInset = 1e-3;  // where along the edge (from each end) the end tries are made
 // Likewise a silhouette edge near which no camera sample hit a surface deeper
 // than the edge (times 1 + kGuideMargin: the edge's own surface recedes beside it)
 // gets Settings::primary_guide_floor of its share of the primary samples (depth_guide.h).
@@ -438,7 +439,9 @@ BoundaryTerms::BoundaryTerms(const TopLevel& top, const SampleContext& context, 
     } else {
         parallel_for(static_cast<int>(plans.size()), s_.threads, [&](int i) { (this->*plans[i])(); }, poll_);
     }
-    if (shadows) guide_shadows();  // its pilots run their own parallel loop, from this (the polling) thread
+    // the tries run their own parallel loops, from this (the polling) thread
+    if (s_.primary_edges) guide_primary();
+    if (shadows) guide_shadows();
 }
 
 BoundaryTerms::~BoundaryTerms() = default;
@@ -464,25 +467,54 @@ void BoundaryTerms::plan_primary() {
         });
     }
     drop_coincident(cands, ends);
-    double length = 0, guided = 0;
-    for (Candidate& c : cands) {
-        length += c.weight;
+    for (Candidate& c : cands)
         if (guide_ && !seen_behind(*guide_, c)) {
             c.share = s_.primary_guide_floor;
             c.weight *= s_.primary_guide_floor;
         }
-        guided += c.weight;
+    primary_->cands = std::move(cands);  // stratified by guide_primary
+}
+
+void BoundaryTerms::guide_primary() {
+    EdgePlan& plan = *primary_;
+    // the edges whose samples at their share, less those at the end floor, could pay for three tries
+    std::vector<int64_t> tried;
+    for (size_t i = 0; i < plan.cands.size(); ++i) {
+        const Candidate& c = plan.cands[i];
+        if (s_.edge_spp * (c.weight / c.share) * (c.share - s_.edge_end_floor) > 3.0)
+            tried.push_back(static_cast<int64_t>(i));
     }
+    std::vector<char> seen(tried.size(), 0);
+    if (!tried.empty())
+        parallel_chunks(0, static_cast<int64_t>(tried.size()), s_.threads, poll_, [&](int, int64_t j) {
+            PrimaryEdgeSample probe;
+            const size_t i = static_cast<size_t>(tried[j]);
+            seen[j] = primary_at(i, 0.5, probe) || primary_at(i, kEndInset, probe) || primary_at(i, 1 - kEndInset, probe);
+        });
+    std::vector<Candidate> cands = std::move(plan.cands);
+    for (size_t j = 0; j < tried.size(); ++j)
+        if (!seen[j]) {
+            Candidate& c = cands[tried[j]];
+            c.weight *= s_.edge_end_floor / c.share;
+            c.share = s_.edge_end_floor;
+        }
+    double guided = 0;
+    for (const Candidate& c : cands) guided += c.weight;
     // the same samples per unit of weight as without the guide: edges with something behind keep their share
-    primary_->stratify(std::move(cands), s_.edge_spp * guided, mix64(s_.seed ^ kPrimaryStream));
+    plan.stratify(std::move(cands), s_.edge_spp * guided, mix64(s_.seed ^ kPrimaryStream));
 }
 
 bool BoundaryTerms::make_primary(int64_t k, PrimaryEdgeSample& out) const {
+    double local;
+    const size_t i = primary_->strata.locate(k, primary_->key, local);
+    return primary_at(i, local, out);
+}
+
+bool BoundaryTerms::primary_at(size_t cand, double local, PrimaryEdgeSample& out) const {
     const TopLevel& top = top_;
     const Mat3& Rc = c_.Rc;
     const Vec3& tc = c_.tc;
-    double local;
-    const Candidate& c = primary_->cands[primary_->strata.locate(k, primary_->key, local)];
+    const Candidate& c = primary_->cands[cand];
     const MeshEdges& E = top.mesh(c.mesh).edges();
     const double lam = image_point(c, local, out.u, out.v);
     const Vec3 x = c.a + lam * (c.b - c.a);
@@ -661,20 +693,20 @@ void BoundaryTerms::guide_shadows() {
         const double per_weight = before > 0 ? plan.samples / before : 0.0;
         std::vector<int64_t> retry;
         for (int64_t i = 0; i < n; ++i)
-            if (!counts[i] && per_weight * plan.cands[i].weight * (kShadowPilotFloor - s_.shadow_end_floor) > 2.0)
+            if (!counts[i] && per_weight * plan.cands[i].weight * (kShadowPilotFloor - s_.edge_end_floor) > 2.0)
                 retry.push_back(i);
         std::vector<char> ends(retry.size(), 0);
         if (!retry.empty())
             parallel_chunks(0, static_cast<int64_t>(retry.size()), s_.threads, poll_, [&](int, int64_t j) {
                 ShadowEdgeSample probe;
                 const size_t i = static_cast<size_t>(retry[j]);
-                ends[j] = shadow_sample(l, i, kShadowEndInset, probe) || shadow_sample(l, i, 1 - kShadowEndInset, probe);
+                ends[j] = shadow_sample(l, i, kEndInset, probe) || shadow_sample(l, i, 1 - kEndInset, probe);
             });
         std::vector<double> share(n, 1.0);  // of its weight, per edge
         for (int64_t i = 0; i < n; ++i)
             if (!counts[i]) share[i] = kShadowPilotFloor;
         for (size_t j = 0; j < retry.size(); ++j)
-            if (!ends[j]) share[retry[j]] = s_.shadow_end_floor;
+            if (!ends[j]) share[retry[j]] = s_.edge_end_floor;
         std::vector<Candidate> cands = std::move(plan.cands);
         double after = 0;
         for (int64_t i = 0; i < n; ++i) {

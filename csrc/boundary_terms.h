@@ -80,8 +80,11 @@ class BoundaryTerms {
     void plan_primary();
     void plan_intersections();
     void plan_shadows();
+    void guide_primary();  // tries at the midpoint and near the ends set each camera contour edge's share; stratifies
     void guide_shadows();  // pilots per light contour edge (midpoint, then ends) set its share of the shadow samples
     bool make_primary(int64_t k, PrimaryEdgeSample& out) const;  // false: sample k contributes nothing
+    // the primary sample at `local` in [0, 1) of candidate edge `cand`'s framed range
+    bool primary_at(size_t cand, double local, PrimaryEdgeSample& out) const;
     bool make_intersection(int64_t k, IntersectionSample& out) const;
     bool make_shadow(int light, int64_t k, ShadowEdgeSample& out) const;
     // the shadow sample at lam along candidate edge `cand` (out.weight is left to the caller)

@@ -125,10 +125,11 @@ struct Settings {
     // The share of its primary samples a silhouette edge keeps where the camera samples saw
     // nothing behind it (depth_guide.h); 1: no guide (it is then not built).
     double primary_guide_floor = 0.25;
-    // The share of its shadow samples a light contour edge keeps where its midpoint and both
-    // ends cast no shadow boundary onto a receiver the camera sees (boundary_terms.cpp: its
-    // pilots); 0.25, the midpoint's floor, or more: the ends are not tried.
-    double shadow_end_floor = 0.05;
+    // The share of its samples a contour edge keeps where tries at its midpoint and near both
+    // ends found nothing that counts (boundary_terms.cpp: a visible receiver of its shadow, or
+    // a surface behind its silhouette); 1: no tries for either term, and 0.25 (the shadow
+    // midpoint's own floor) none for shadows.
+    double edge_end_floor = 0.05;
     // Meshes whose contour edges each term samples (1 = yes), from the scene
     // analysis (torchigd/terms.py): a mesh that cannot hide or shadow anything
     // has none worth sampling. Empty: every mesh.

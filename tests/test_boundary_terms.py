@@ -177,20 +177,22 @@ def test_shadow_samples_go_where_a_shadow_boundary_is_seen():
     assert alone["shadow_kept"] > 0.1 * alone["shadow_samples"], alone  # 4 % without the pilots
 
 
-def test_shadow_edges_whose_midpoint_and_ends_miss_get_fewer_samples(kernel_constant):
-    """An edge whose pilot fails at its midpoint is tried near both ends where that can save
-    rays; if those fail too it gets a twentieth of its share, not a quarter (SHADOW_END_FLOOR;
-    0.25 turns the end tries off). A bunny alone at 128²: most of its light contour edges cast
-    onto nothing, and they lose samples while those that count keep theirs."""
+def test_contour_edges_whose_midpoint_and_ends_miss_get_fewer_samples(kernel_constant):
+    """A light contour edge whose pilot fails at its midpoint is tried near both ends where that
+    can save rays, and a camera contour edge at its midpoint and near both ends; if all fail it
+    gets a twentieth of its share (EDGE_END_FLOOR; 1 turns the tries off). A bunny alone at 128²:
+    most of its contour edges are hidden, have background behind or cast onto nothing, and they
+    lose samples while those that count keep theirs."""
     sc = scenes.bunny_wall(128)
     counts = {}
-    for floor in (0.25, 0.05):
-        kernel_constant("SHADOW_END_FLOOR", floor)
+    for floor in (1.0, 0.05):
+        kernel_constant("EDGE_END_FLOOR", floor)
         counts[floor] = torchigd.explain(sc.meshes[0], sc.cam, {"translation": torch.zeros(3)}, lights=sc.lights,
-                                         terms="shadow").edges
-    off, on = counts[0.25], counts[0.05]
-    assert on["shadow_samples"] < 0.6 * off["shadow_samples"], (on, off)
-    assert on["shadow_kept"] > 0.95 * off["shadow_kept"], (on, off)
+                                         terms="all").edges
+    off, on = counts[1.0], counts[0.05]
+    for term in ("primary", "shadow"):
+        assert on[f"{term}_samples"] < 0.6 * off[f"{term}_samples"], (term, on, off)
+        assert on[f"{term}_kept"] > 0.9 * off[f"{term}_kept"], (term, on, off)
 
 
 def _shadow_strip(size):
@@ -211,12 +213,12 @@ def test_the_end_floor_keeps_the_shadow_gradient_unbiased(kernel_constant):
     the gradient) or if the end tries find the receiver (the edge would keep its samples)."""
     size = 48
     sc = _shadow_strip(size)
-    kernel_constant("SHADOW_END_FLOOR", 0.05)
+    kernel_constant("EDGE_END_FLOOR", 0.05)
     p = {"translation": torch.zeros(2, 3)}
     floored = torchigd.explain(sc.meshes, sc.cam, p, lights=sc.lights, wrt="translation").edges
-    kernel_constant("SHADOW_END_FLOOR", 0.25)
+    kernel_constant("EDGE_END_FLOOR", 1.0)
     quarter = torchigd.explain(sc.meshes, sc.cam, p, lights=sc.lights, wrt="translation").edges
-    kernel_constant("SHADOW_END_FLOOR", 0.05)
+    kernel_constant("EDGE_END_FLOOR", 0.05)
     assert floored["shadow_samples"] < 0.25 * quarter["shadow_samples"], (floored, quarter)  # every edge floored
     assert floored["shadow_kept"] > 0, floored
     w = smooth_weight(size, size, seed=3)
@@ -228,6 +230,36 @@ def test_the_end_floor_keeps_the_shadow_gradient_unbiased(kernel_constant):
     print(f"shadow strip: auto {grads.mean():.1f} +- {se:.1f}, interior {interior.mean():.1f}, FD {fds.mean():.1f}")
     assert ok, (grads, fds, diff, se)
     assert not agree(interior, fds)[0]  # the shadow term makes the whole gradient here
+
+
+def test_the_end_floor_keeps_the_occlusion_gradient_unbiased(kernel_constant):
+    """A card moves before a small patch that lies behind only the stretch from 0.15 to 0.35 of
+    its right edge: the tries at that edge's midpoint and near both ends all find background
+    behind, so the edge that makes the occlusion term gets the end floor. Fails if its samples
+    are not weighted by their share (the term would all but vanish) or if the tries find the patch."""
+    size = 48
+    light = [torchigd.PointLight((0.5, 0.8, 2.5), 6.0)]
+    card = scenes.quad((0, 0, 0.3), (0.4, 0, 0), (0, 0.4, 0), albedo=(0.8, 0.5, 0.3))
+    patch = scenes.quad((0.55, -0.257, -0.3), (0.25, 0, 0), (0, 0.103, 0), albedo=(0.3, 0.6, 0.8))
+    meshes, cam = [card, patch], scenes._camera(size)
+    p = {"translation": torch.zeros(2, 3)}
+    kernel_constant("EDGE_END_FLOOR", 1.0)
+    every = torchigd.explain(meshes, cam, p, lights=light, wrt="translation").edges
+    kernel_constant("EDGE_END_FLOOR", 0.05)
+    floored = torchigd.explain(meshes, cam, p, lights=light, wrt="translation").edges
+    assert floored["primary_samples"] < 0.25 * every["primary_samples"], (floored, every)  # every edge floored
+    d = torch.zeros(2, 3, dtype=F64)
+    d[0, 0] = 1.0
+    w = smooth_weight(size, size, seed=3)
+    args = (meshes, cam, light, "translation", d)
+    grads = scalar_grad(*args, w, spp=16, seeds=range(8))
+    interior = scalar_grad(*args, w, spp=16, seeds=range(2), terms="interior")
+    fds = scalar_fd(*args, 0.75 / cam.fx, w, spp=64, seeds=range(100, 103))
+    ok, diff, se = agree(grads, fds)
+    print(f"card before a patch: auto {grads.mean():.1f} +- {se:.1f}, interior {interior.mean():.1f}, "
+          f"FD {fds.mean():.1f}")
+    assert ok, (grads, fds, diff, se)
+    assert not agree(interior, fds)[0]  # the occlusion term is what makes the difference
 
 
 def test_primary_samples_go_where_a_surface_is_seen_behind(kernel_constant):

@@ -48,10 +48,10 @@ RAY_EPS_REL = 1e-6      # shadow-ray offset, relative to the size of the mesh hi
 # The share of the primary boundary samples a silhouette edge keeps where no camera sample
 # saw a surface behind it (csrc/depth_guide.h); 1 turns that guide off (benchmarks compare both).
 PRIMARY_GUIDE_FLOOR = 0.25
-# The share of the shadow samples a light contour edge keeps where its pilots at the midpoint
-# and near both ends saw no shadow boundary on a visible receiver (csrc/boundary_terms.cpp);
-# 0.25 (the midpoint's own floor) turns the end pilots off (benchmarks and a test compare both).
-SHADOW_END_FLOOR = 0.05
+# The share of its samples a contour edge keeps where tries at its midpoint and near both ends
+# found nothing that counts: no visible receiver of its shadow, no surface behind its silhouette
+# (csrc/boundary_terms.cpp); 1 turns the tries off (tests compare both).
+EDGE_END_FLOOR = 0.05
 # Hits kept by forwards for their backward or jvp, all renders together; beyond
 # it the oldest are dropped (their backward re-traces). Memory stays bounded at any spp.
 SAMPLE_CACHE_MB = 128
@@ -426,7 +426,7 @@ def _kept_settings(c: Config, seed: int, scene_grad: bool, choice):
         shadow_edges=bool(shadow), edge_spp=float(c.edge_spp), primary_meshes=_mask(primary_meshes),
         shadow_meshes=_mask(shadow_meshes), intersection_pairs=[i for pair in crossing for i in pair],
         sampler=c.sampler, primary_guide_floor=PRIMARY_GUIDE_FLOOR,
-        shadow_end_floor=SHADOW_END_FLOOR)
+        edge_end_floor=EDGE_END_FLOOR)
 
 
 def _mask(flags):
