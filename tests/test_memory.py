@@ -118,6 +118,6 @@ def test_edge_samples_stream_in_batches_so_memory_does_not_grow_with_edge_spp():
         samples, mb = out.stdout.strip().splitlines()[-2:]
         return int(samples), float(mb)
 
-    (n_low, low), (n_high, high) = run(16), run(4096)
+    (n_low, low), (n_high, high) = run(16), run(8192)
     assert n_high > 1_500_000 and n_high > 50 * n_low  # stored whole, these would take > 250 MB
     assert high - low < 60, (low, high)
