@@ -535,12 +535,12 @@ bool BoundaryTerms::primary_at(size_t cand, double local, PrimaryEdgeSample& out
     const double world_per_px = xc.z / std::min(c_.intr.fx, c_.intr.fy);
     const double outside = std::max(kOutsidePx, kOutsideShadowOffsets * s_.shadow_offset(xw) / world_per_px);
     const Vec3 dir = mul(Rc, camera_ray_dir(c_.intr, out.u + outside * out.nu[0], out.v + outside * out.nu[1]));
-    // one ray from the camera just outside the silhouette (dir has unit camera depth): is the edge
-    // point hidden (nearer than it, less the gap as a fraction of the way), and what lies beyond (B)
-    const double dist = length(xw - tc);
-    SingleHit h;
-    if (!first_hit_past_edge(top, tc, dir, dist > gap ? xc.z * (1 - gap / dist) : 0.0, xc.z + gap, own, h))
-        return false;  // the edge point is hidden
+    // Is the edge point itself hidden (a segment to it), and what lies beyond it just outside the
+    // silhouette (dir has unit camera depth)? One ray just outside cannot tell both: near a silhouette it
+    // grazes the mesh's own faces beside the edge, which then hid points that were visible (on the bunny
+    // before a wall, a y-gradient 3x its finite differences: test_boundary_terms.py).
+    if (hidden(top, tc, xw, gap, own)) return false;
+    const SingleHit h = first_hit_except(top, tc, dir, xc.z + gap, INFINITY, own);
     if (!h.hit) return false;  // background behind: A_B - b = 0
     Vec3 xwB, nwB;
     if (!make_hit_record(top, s_, p_, h.mesh, h.face, h.b1, h.b2, dir, out.back, xwB, nwB)) return false;

@@ -78,6 +78,25 @@ def test_reverse_and_forward_modes_are_adjoint():
     assert boundary_r == pytest.approx(boundary_f, rel=1e-9)
 
 
+def test_the_bunny_before_a_wall_moving_up_matches_finite_differences():
+    """The acceptance scene moved along y, where the bunny's silhouette sweeps the wall. A camera
+    edge point must be tested for visibility by a segment to the point itself: a ray just outside
+    the silhouette grazes the bunny's own faces beside the edge, and taking it for the test hid
+    visible edge points (the gradient read 3x its finite differences)."""
+    sc = scenes.bunny_wall(SIZE)
+    d = torch.zeros(2, 3, dtype=F64)
+    d[0, 1] = 1.0
+    # the loss mean(img²), linearised at the rest pose: it weighs the bright wall beside the silhouette
+    img = torchigd.render(sc.meshes, sc.cam, {}, lights=sc.lights, spp=256, seed=9).double()
+    w = 2 * img / img.numel()
+    args = (sc.meshes, sc.cam, sc.lights, "translation", d)
+    grads = scalar_grad(*args, w, spp=32, seeds=range(4))
+    fds = scalar_fd(*args, sc.step, w, spp=128, seeds=range(100, 103))
+    ok, diff, se = agree(grads, fds)
+    print(f"bunny before a wall, y: auto {grads.mean():.6f}, FD {fds.mean():.6f} (error {diff / abs(fds.mean()):.1%})")
+    assert ok, (grads, fds, diff, se)
+
+
 def test_light_position_gradient_includes_the_moving_shadow():
     sc = scenes.sphere_floor(SIZE)
     w = smooth_weight(SIZE, SIZE, seed=4)
