@@ -69,7 +69,7 @@ struct Candidate {
     double ua[2] = {0, 0}, ub[2] = {0, 0};
     double s0 = 0, s1 = 1;     // image-linear parameter range within the filter's reach
     double weight = 0;         // primary and intersections: image length; shadow: angle subtended at the light
-    double share = 1;          // primary: the factor its guide put on its weight
+    double share = 1;          // primary: the factor its guide and tries put on its weight
 };
 
 Vec3 pivot_of(const Settings& s, int m) { return ParamSet::load_vec(&s.pivots[3 * m]); }
@@ -252,6 +252,14 @@ void parallel_chunks(int64_t k0, int64_t k1, int threads, const Poll& poll, F&& 
             for (int64_t k = k0 + static_cast<int64_t>(c) * kChunk; k < end; ++k) f(c, k);
         },
         poll);
+}
+
+// try_at(i) for every i in [0, n) in parallel (the pilots and tries of the sampling plans): whether each succeeded.
+template <class Try>
+std::vector<char> tried_in_parallel(int64_t n, int threads, const Poll& poll, Try&& try_at) {
+    std::vector<char> out(static_cast<size_t>(n), 0);
+    if (n > 0) parallel_chunks(0, n, threads, poll, [&](int, int64_t i) { out[static_cast<size_t>(i)] = try_at(i); });
+    return out;
 }
 
 // Runs make(k, out) for samples [k0, k1) in parallel; the results come back in sample order.
@@ -484,12 +492,11 @@ void BoundaryTerms::guide_primary() {
         if (s_.edge_spp * (c.weight / c.share) * (c.share - s_.edge_end_floor) > 3.0)
             tried.push_back(static_cast<int64_t>(i));
     }
-    std::vector<char> seen(tried.size(), 0);
-    if (!tried.empty())
-        parallel_chunks(0, static_cast<int64_t>(tried.size()), s_.threads, poll_, [&](int, int64_t j) {
+    const std::vector<char> seen =
+        tried_in_parallel(static_cast<int64_t>(tried.size()), s_.threads, poll_, [&](int64_t j) {
             PrimaryEdgeSample probe;
             const size_t i = static_cast<size_t>(tried[j]);
-            seen[j] = primary_at(i, 0.5, probe) || primary_at(i, kEndInset, probe) || primary_at(i, 1 - kEndInset, probe);
+            return primary_at(i, 0.5, probe) || primary_at(i, kEndInset, probe) || primary_at(i, 1 - kEndInset, probe);
         });
     std::vector<Candidate> cands = std::move(plan.cands);
     for (size_t j = 0; j < tried.size(); ++j)
@@ -538,7 +545,7 @@ bool BoundaryTerms::primary_at(size_t cand, double local, PrimaryEdgeSample& out
     // Is the edge point itself hidden (a segment to it), and what lies beyond it just outside the
     // silhouette (dir has unit camera depth)? One ray just outside cannot tell both: near a silhouette it
     // grazes the mesh's own faces beside the edge, which then hid points that were visible (on the bunny
-    // before a wall, a y-gradient 3x its finite differences: test_boundary_terms.py).
+    // before a wall, a y-gradient 2.6x its finite differences: test_boundary_terms.py).
     if (hidden(top, tc, xw, gap, own)) return false;
     const SingleHit h = first_hit_except(top, tc, dir, xc.z + gap, INFINITY, own);
     if (!h.hit) return false;  // background behind: A_B - b = 0
@@ -682,10 +689,9 @@ void BoundaryTerms::guide_shadows() {
     for (int l = 0; l < static_cast<int>(shadow_.size()); ++l) {
         EdgePlan& plan = *shadow_[l];
         const int64_t n = static_cast<int64_t>(plan.cands.size());
-        std::vector<char> counts(n, 0);
-        parallel_chunks(0, n, s_.threads, poll_, [&](int, int64_t i) {
+        const std::vector<char> counts = tried_in_parallel(n, s_.threads, poll_, [&](int64_t i) {
             ShadowEdgeSample probe;
-            counts[i] = shadow_sample(l, static_cast<size_t>(i), 0.5, probe);
+            return shadow_sample(l, static_cast<size_t>(i), 0.5, probe);
         });
         double before = 0;
         for (const Candidate& c : plan.cands) before += c.weight;
@@ -695,12 +701,11 @@ void BoundaryTerms::guide_shadows() {
         for (int64_t i = 0; i < n; ++i)
             if (!counts[i] && per_weight * plan.cands[i].weight * (kShadowPilotFloor - s_.edge_end_floor) > 2.0)
                 retry.push_back(i);
-        std::vector<char> ends(retry.size(), 0);
-        if (!retry.empty())
-            parallel_chunks(0, static_cast<int64_t>(retry.size()), s_.threads, poll_, [&](int, int64_t j) {
+        const std::vector<char> ends =
+            tried_in_parallel(static_cast<int64_t>(retry.size()), s_.threads, poll_, [&](int64_t j) {
                 ShadowEdgeSample probe;
                 const size_t i = static_cast<size_t>(retry[j]);
-                ends[j] = shadow_sample(l, i, kEndInset, probe) || shadow_sample(l, i, 1 - kEndInset, probe);
+                return shadow_sample(l, i, kEndInset, probe) || shadow_sample(l, i, 1 - kEndInset, probe);
             });
         std::vector<double> share(n, 1.0);  // of its weight, per edge
         for (int64_t i = 0; i < n; ++i)

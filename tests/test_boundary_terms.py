@@ -82,7 +82,7 @@ def test_the_bunny_before_a_wall_moving_up_matches_finite_differences():
     """The acceptance scene moved along y, where the bunny's silhouette sweeps the wall. A camera
     edge point must be tested for visibility by a segment to the point itself: a ray just outside
     the silhouette grazes the bunny's own faces beside the edge, and taking it for the test hid
-    visible edge points (the gradient read 3x its finite differences)."""
+    visible edge points (the gradient read 2.6x its finite differences)."""
     sc = scenes.bunny_wall(SIZE)
     d = torch.zeros(2, 3, dtype=F64)
     d[0, 1] = 1.0
