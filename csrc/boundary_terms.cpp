@@ -14,13 +14,20 @@
 namespace tigd {
 
 namespace {
-// Image offset of the ray that finds B just outside a silhouette: kOutsidePx,
-// or more where that is less than kOutsideShadowOffsets shadow-ray offsets in
-// the world (B's shadow ray must not start inside F where the two touch).
+// The rays that pass just outside an edge (to find B behind a silhouette, or the
+// receiver beyond an occluder's edge) pass kOutsideFloat times the magnitude of
+// the coordinates outside it: about one float32 rounding, which the edge's own
+// faces (skipped) absorb if the ray lands inside. Any wider offset is a bias:
+// beside a cusp of a contour the mesh's own far surface shows in a sliver that
+// narrows to nothing at the cusp's vertex, and a wider ray jumps over it onto what
+// lies beyond (the bunny before a wall, moved up, read 1.7x its finite differences
+// with 10 shadow offsets).
+constexpr double kOutsideFloat = 1e-7;
+// Where the surface so found behind a silhouette touches the edge point (within
+// kOutsideShadowOffsets shadow-ray offsets), B is looked up that far out instead:
+// its shadow ray must not start inside F. kOutsidePx is the least image offset then.
 constexpr double kOutsidePx = 1e-3;
 constexpr double kOutsideShadowOffsets = 10.0;
-// World offset, per unit of edge length, of the light ray that passes just outside an occluder's edge.
-constexpr double kOutsideEdge = 1e-3;
 // Depth gaps below kFloatGap * (magnitude of the coordinates) + kFeatureGap * (the
 // edge's length) do not separate two surfaces: float32 tracing cannot resolve
 // the first, and the second is far below any feature of the edge sampled.
@@ -540,14 +547,21 @@ bool BoundaryTerms::primary_at(size_t cand, double local, PrimaryEdgeSample& out
     const SkipFaces own = edge_faces(E, c.mesh, c.edge);
     const double gap = depth_gap(tc, xw, length(E.end(c.edge, 1) - E.end(c.edge, 0)));
     const double world_per_px = xc.z / std::min(c_.intr.fx, c_.intr.fy);
-    const double outside = std::max(kOutsidePx, kOutsideShadowOffsets * s_.shadow_offset(xw) / world_per_px);
-    const Vec3 dir = mul(Rc, camera_ray_dir(c_.intr, out.u + outside * out.nu[0], out.v + outside * out.nu[1]));
+    auto ray_outside = [&](double px) {  // through the image point px pixels outside; unit camera depth
+        return mul(Rc, camera_ray_dir(c_.intr, out.u + px * out.nu[0], out.v + px * out.nu[1]));
+    };
     // Is the edge point itself hidden (a segment to it), and what lies beyond it just outside the
-    // silhouette (dir has unit camera depth)? One ray just outside cannot tell both: near a silhouette it
-    // grazes the mesh's own faces beside the edge, which then hid points that were visible (on the bunny
-    // before a wall, a y-gradient 2.6x its finite differences: test_boundary_terms.py).
+    // silhouette? One ray just outside cannot tell both: near a silhouette it grazes the mesh's own
+    // faces beside the edge, which then hid points that were visible (on the bunny before a wall, a
+    // y-gradient 2.6x its finite differences: test_boundary_terms.py).
     if (hidden(top, tc, xw, gap, own)) return false;
-    const SingleHit h = first_hit_except(top, tc, dir, xc.z + gap, INFINITY, own);
+    const double shadow_offsets = kOutsideShadowOffsets * s_.shadow_offset(xw);
+    Vec3 dir = ray_outside(kOutsideFloat * (max_abs(tc) + max_abs(xw)) / world_per_px);  // see kOutsideFloat
+    SingleHit h = first_hit_except(top, tc, dir, xc.z + gap, INFINITY, own);
+    if (h.hit && h.t - xc.z < shadow_offsets) {  // B touches F: see kOutsideShadowOffsets
+        dir = ray_outside(std::max(kOutsidePx, shadow_offsets / world_per_px));
+        h = first_hit_except(top, tc, dir, xc.z + gap, INFINITY, own);
+    }
     if (!h.hit) return false;  // background behind: A_B - b = 0
     Vec3 xwB, nwB;
     if (!make_hit_record(top, s_, p_, h.mesh, h.face, h.b1, h.b2, dir, out.back, xwB, nwB)) return false;
@@ -767,7 +781,7 @@ bool BoundaryTerms::shadow_sample(int light, size_t cand, double lam, ShadowEdge
     const double inward = dot(side, mul(Ro, out.inward_rest));
     if (inward == 0) return false;
     const double toward = inward > 0 ? 1.0 : -1.0;
-    const double offset = kOutsideEdge * feature + kFloatGap * (max_abs(ew) + (kind == LightKind::Point ? dist : 0.0));
+    const double offset = kOutsideFloat * (max_abs(ew) + (kind == LightKind::Point ? dist : 0.0));
     const double gap = depth_gap(kind == LightKind::Point ? lv : ew, ew, feature);
     SingleHit h;
     Vec3 origin, dir;

@@ -79,10 +79,16 @@ def test_reverse_and_forward_modes_are_adjoint():
 
 
 def test_the_bunny_before_a_wall_moving_up_matches_finite_differences():
-    """The acceptance scene moved along y, where the bunny's silhouette sweeps the wall. A camera
-    edge point must be tested for visibility by a segment to the point itself: a ray just outside
-    the silhouette grazes the bunny's own faces beside the edge, and taking it for the test hid
-    visible edge points (the gradient read 2.6x its finite differences)."""
+    """The acceptance scene moved along y, where the bunny's silhouette sweeps the wall; its
+    y-gradient is a small difference of large terms, so it shows biases of either.
+    - A camera edge point must be tested for visibility by a segment to the point itself: a ray just
+      outside the silhouette grazes the bunny's own faces beside the edge, and taking it for the test
+      hid visible edge points (the gradient read 2.6x its finite differences).
+    - The ray that finds what lies behind the silhouette must pass as close to it as float32 allows:
+      beside a cusp of the contour the bunny's own far surface shows in a sliver that narrows to
+      nothing at the cusp's vertex, and ten shadow-ray offsets out (about 0.003 px here) that ray
+      jumped over it onto the wall (error 61%).
+    Finite differences at a quarter pixel: at half a pixel their own truncation error is about 20%."""
     sc = scenes.bunny_wall(SIZE)
     d = torch.zeros(2, 3, dtype=F64)
     d[0, 1] = 1.0
@@ -90,8 +96,8 @@ def test_the_bunny_before_a_wall_moving_up_matches_finite_differences():
     img = torchigd.render(sc.meshes, sc.cam, {}, lights=sc.lights, spp=256, seed=9).double()
     w = 2 * img / img.numel()
     args = (sc.meshes, sc.cam, sc.lights, "translation", d)
-    grads = scalar_grad(*args, w, spp=32, seeds=range(4))
-    fds = scalar_fd(*args, sc.step, w, spp=128, seeds=range(100, 103))
+    grads = scalar_grad(*args, w, spp=16, seeds=range(8), edge_spp=32)
+    fds = scalar_fd(*args, sc.step / 2, w, spp=512, seeds=range(100, 106))
     ok, diff, se = agree(grads, fds)
     print(f"bunny before a wall, y: auto {grads.mean():.6f}, FD {fds.mean():.6f} (error {diff / abs(fds.mean()):.1%})")
     assert ok, (grads, fds, diff, se)
