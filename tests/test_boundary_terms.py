@@ -78,9 +78,12 @@ def test_reverse_and_forward_modes_are_adjoint():
     assert boundary_r == pytest.approx(boundary_f, rel=1e-9)
 
 
-def test_the_bunny_before_a_wall_moving_up_matches_finite_differences():
-    """The acceptance scene moved along y, where the bunny's silhouette sweeps the wall; its
-    y-gradient is a small difference of large terms, so it shows biases of either.
+@pytest.mark.parametrize("key, axis", [("translation", 1), ("translation", 0), ("translation", 2),
+                                       ("rotation", 0), ("rotation", 1), ("rotation", 2)])
+def test_the_bunny_before_a_wall_matches_finite_differences_along_each_axis(key, axis):
+    """The acceptance scene moved along y (first), where the bunny's silhouette sweeps the wall; its
+    y-gradient is a small difference of large terms, so it shows biases of either. The other
+    translation and rotation axes guard against biases the acceptance tests' one direction misses.
     - A camera edge point must be tested for visibility by a segment to the point itself: a ray just
       outside the silhouette grazes the bunny's own faces beside the edge, and taking it for the test
       hid visible edge points (the gradient read 2.6x its finite differences).
@@ -91,15 +94,17 @@ def test_the_bunny_before_a_wall_moving_up_matches_finite_differences():
     Finite differences at a quarter pixel: at half a pixel their own truncation error is about 20%."""
     sc = scenes.bunny_wall(SIZE)
     d = torch.zeros(2, 3, dtype=F64)
-    d[0, 1] = 1.0
+    d[0, axis] = 1.0
     # the loss mean(img²), linearised at the rest pose: it weighs the bright wall beside the silhouette
     img = torchigd.render(sc.meshes, sc.cam, {}, lights=sc.lights, spp=256, seed=9).double()
     w = 2 * img / img.numel()
-    args = (sc.meshes, sc.cam, sc.lights, "translation", d)
+    args = (sc.meshes, sc.cam, sc.lights, key, d)
     grads = scalar_grad(*args, w, spp=16, seeds=range(8), edge_spp=32)
-    fds = scalar_fd(*args, sc.step / 2, w, spp=512, seeds=range(100, 106))
+    quarter_pixel = sc.step / 2 / (0.3 if key == "rotation" else 1.0)  # 0.3: about the bunny's radius
+    fds = scalar_fd(*args, quarter_pixel, w, spp=512, seeds=range(100, 106))
     ok, diff, se = agree(grads, fds)
-    print(f"bunny before a wall, y: auto {grads.mean():.6f}, FD {fds.mean():.6f} (error {diff / abs(fds.mean()):.1%})")
+    print(f"bunny before a wall, {key} {'xyz'[axis]}: auto {grads.mean():.3g}, FD {fds.mean():.3g} "
+          f"(error {diff / abs(fds.mean()):.1%})")
     assert ok, (grads, fds, diff, se)
 
 
