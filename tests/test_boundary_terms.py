@@ -108,6 +108,26 @@ def test_the_bunny_before_a_wall_matches_finite_differences_along_each_axis(key,
     assert ok, (grads, fds, diff, se)
 
 
+@pytest.mark.xfail(strict=True, reason="known bias (README, Limits): a face edge-on to a directional light")
+def test_a_face_edge_on_to_a_directional_light_inside_the_shadows_outline():
+    """An icosphere lit along a direction that lies in one of its faces' planes (to rounding), its
+    shadow on a wall seen alone: the shadow gradient reads 8 % low. Passing means the bias is gone
+    (then drop the xfail and the README's paragraph)."""
+    wall = scenes.wall()
+    cam = torchigd.Camera.look_at(eye=(0.0, 0.1, 2.4), target=(-0.55, -0.5, -0.45), fov=8.0, width=SIZE, height=SIZE)
+    meshes, lights = [scenes.sphere(0.3), wall], [torchigd.DirectionalLight((-0.8, -1.2, -2.0), 1.0)]
+    img = torchigd.render(meshes, cam, {}, lights=lights, spp=256, seed=9).double()
+    w = 2 * img / img.numel()
+    d = torch.zeros(2, 3, dtype=F64)
+    d[0, 1] = 1.0
+    args = (meshes, cam, lights, "translation", d)
+    grads = scalar_grad(*args, w, spp=16, seeds=range(6), edge_spp=32)
+    fds = scalar_fd(*args, 0.25 * 2.4 / cam.fx, w, spp=512, seeds=range(100, 104))
+    ok, diff, se = agree(grads, fds, rel=0.02)
+    print(f"edge-on face: auto {grads.mean():.5f}, FD {fds.mean():.5f} (error {diff / abs(fds.mean()):.1%})")
+    assert ok, (grads, fds, diff, se)
+
+
 def test_light_position_gradient_includes_the_moving_shadow():
     sc = scenes.sphere_floor(SIZE)
     w = smooth_weight(SIZE, SIZE, seed=4)
