@@ -12,7 +12,8 @@ import torch
 
 import torchigd
 from conftest import smooth_weight
-from torchigd.finite_differences import F64, agree, box3, image_fd, rel_l1, scalar_fd, scalar_grad
+from torchigd.finite_differences import (F64, agree, box3, image_fd, pixel_world_size, rel_l1, scalar_fd,
+                                         scalar_grad)
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "examples"))
 import scenes  # noqa: E402
@@ -78,6 +79,16 @@ def test_reverse_and_forward_modes_are_adjoint():
     assert boundary_r == pytest.approx(boundary_f, rel=1e-9)
 
 
+def _linearised_against_fd(meshes, cam, lights, key, d, h, grad_seeds, fd_seeds):
+    """Gradients (terms="auto", edge_spp 32) and central differences at step h of the loss
+    mean(img²) linearised at the rest pose (it weighs the bright surfaces beside the silhouettes)."""
+    img = torchigd.render(meshes, cam, {}, lights=lights, spp=256, seed=9).double()
+    w = 2 * img / img.numel()
+    args = (meshes, cam, lights, key, d)
+    return (scalar_grad(*args, w, spp=16, seeds=grad_seeds, edge_spp=32),
+            scalar_fd(*args, h, w, spp=512, seeds=fd_seeds))
+
+
 @pytest.mark.parametrize("key, axis", [("translation", 1), ("translation", 0), ("translation", 2),
                                        ("rotation", 0), ("rotation", 1), ("rotation", 2)])
 def test_the_bunny_before_a_wall_matches_finite_differences_along_each_axis(key, axis):
@@ -95,13 +106,8 @@ def test_the_bunny_before_a_wall_matches_finite_differences_along_each_axis(key,
     sc = scenes.bunny_wall(SIZE)
     d = torch.zeros(2, 3, dtype=F64)
     d[0, axis] = 1.0
-    # the loss mean(img²), linearised at the rest pose: it weighs the bright wall beside the silhouette
-    img = torchigd.render(sc.meshes, sc.cam, {}, lights=sc.lights, spp=256, seed=9).double()
-    w = 2 * img / img.numel()
-    args = (sc.meshes, sc.cam, sc.lights, key, d)
-    grads = scalar_grad(*args, w, spp=16, seeds=range(8), edge_spp=32)
     quarter_pixel = sc.step / 2 / (0.3 if key == "rotation" else 1.0)  # 0.3: about the bunny's radius
-    fds = scalar_fd(*args, quarter_pixel, w, spp=512, seeds=range(100, 106))
+    grads, fds = _linearised_against_fd(sc.meshes, sc.cam, sc.lights, key, d, quarter_pixel, range(8), range(100, 106))
     ok, diff, se = agree(grads, fds)
     print(f"bunny before a wall, {key} {'xyz'[axis]}: auto {grads.mean():.3g}, FD {fds.mean():.3g} "
           f"(error {diff / abs(fds.mean()):.1%})")
@@ -116,13 +122,10 @@ def test_a_face_edge_on_to_a_directional_light_inside_the_shadows_outline():
     wall = scenes.wall()
     cam = torchigd.Camera.look_at(eye=(0.0, 0.1, 2.4), target=(-0.55, -0.5, -0.45), fov=8.0, width=SIZE, height=SIZE)
     meshes, lights = [scenes.sphere(0.3), wall], [torchigd.DirectionalLight((-0.8, -1.2, -2.0), 1.0)]
-    img = torchigd.render(meshes, cam, {}, lights=lights, spp=256, seed=9).double()
-    w = 2 * img / img.numel()
     d = torch.zeros(2, 3, dtype=F64)
     d[0, 1] = 1.0
-    args = (meshes, cam, lights, "translation", d)
-    grads = scalar_grad(*args, w, spp=16, seeds=range(6), edge_spp=32)
-    fds = scalar_fd(*args, 0.25 * 2.4 / cam.fx, w, spp=512, seeds=range(100, 104))
+    quarter_pixel = 0.25 * pixel_world_size(cam, 2.4)
+    grads, fds = _linearised_against_fd(meshes, cam, lights, "translation", d, quarter_pixel, range(6), range(100, 104))
     ok, diff, se = agree(grads, fds, rel=0.02)
     print(f"edge-on face: auto {grads.mean():.5f}, FD {fds.mean():.5f} (error {diff / abs(fds.mean()):.1%})")
     assert ok, (grads, fds, diff, se)
