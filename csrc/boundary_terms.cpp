@@ -28,6 +28,17 @@ constexpr double kOutsideFloat = 1e-7;
 // its shadow ray must not start inside F. kOutsidePx is the least image offset then.
 constexpr double kOutsidePx = 1e-3;
 constexpr double kOutsideShadowOffsets = 10.0;
+// The shadow edges are found and traced with each light moved by kLightNudge (of a
+// directional light's direction, of the scene's farthest distance from a point light)
+// along a fixed direction, off every axis and diagonal. Where a light lies in a face's plane (a
+// sun straight down on a box's sides) the face is edge-on: whether its edges are light
+// contours and whether a ray toward the light that runs along it is blocked where it
+// leaves it are both decided by rounding, one edge and one ray at a time, and need not
+// agree (an icosphere's shadow read 8 % low). Nudged, every such face is lit or not, the
+// same for every decision, and the rays toward the light leave it at an angle float32
+// resolves. The shadow edges move by kLightNudge of their distances from the occluder,
+// far below a pixel; the image, the shading and their derivatives use the light itself.
+constexpr double kLightNudge = 1e-5;
 // Depth gaps below kFloatGap * (magnitude of the coordinates) + kFeatureGap * (the
 // edge's length) do not separate two surfaces: float32 tracing cannot resolve
 // the first, and the second is far below any feature of the edge sampled.
@@ -91,6 +102,27 @@ double max_abs(const Vec3& v) { return std::max({std::fabs(v.x), std::fabs(v.y),
 // See kFloatGap: the depth gap that separates two surfaces on the ray from `from` to `to`.
 double depth_gap(const Vec3& from, const Vec3& to, double feature) {
     return kFloatGap * (max_abs(from) + max_abs(to) + length(to - from)) + kFeatureGap * feature;
+}
+
+// See kLightNudge. Two fixed unit directions; a directional light is turned toward the
+// one further from its own direction.
+Vec3 nudged_light(LightKind kind, const Vec3& lv, const TopLevel& top, const Settings& s, const ParamSet& p) {
+    static const Vec3 ua = (1.0 / std::sqrt(3.0 + 0.9)) * Vec3{1.0, 1.1, 1.3};
+    static const Vec3 ub = (1.0 / std::sqrt(1.69 + 0.16 + 2.25)) * Vec3{-1.3, 0.4, 1.5};
+    if (kind == LightKind::Directional) {
+        const double len = length(lv);
+        if (!(len > 0)) return lv;
+        const Vec3 d = (1.0 / len) * lv;
+        const Vec3 u = std::fabs(dot(ua, d)) <= std::fabs(dot(ub, d)) ? ua : ub;
+        const Vec3 side = u - dot(u, d) * d;
+        return lv + (kLightNudge * len / length(side)) * side;
+    }
+    double reach = 0;  // to the farthest point of any mesh's bounding sphere
+    for (int m = 0; m < top.num_meshes(); ++m) {
+        const MeshEdges& E = top.mesh(m).edges();
+        reach = std::max(reach, length(to_world(s, p, m, E.centre) - lv) + 0.5 * E.size);
+    }
+    return lv + (kLightNudge * reach) * ua;
 }
 
 SkipFaces edge_faces(const MeshEdges& E, int mesh, int64_t e) {
@@ -441,7 +473,10 @@ BoundaryTerms::BoundaryTerms(const TopLevel& top, const SampleContext& context, 
                              const DepthGuide* guide)
     : top_(top), c_(context), s_(context.s), p_(context.p), poll_(poll), guide_(guide), primary_(new EdgePlan),
       intersection_(new EdgePlan) {
-    for (int l = 0; l < p_.num_lights; ++l) shadow_.emplace_back(new EdgePlan);
+    for (int l = 0; l < p_.num_lights; ++l) {
+        shadow_.emplace_back(new EdgePlan);
+        shadow_light_.push_back(nudged_light(s_.light_kind[l], p_.light_v(l), top_, s_, p_));
+    }
     if (s_.edge_spp <= 0) return;
     const bool shadows = s_.shadow_edges && s_.channels.rgb == 0;
     // the plans are independent (camera contours, intersection curves, light contours): one thread each
@@ -658,7 +693,7 @@ void BoundaryTerms::plan_shadows() {
     for (int l = 0; l < p_.num_lights; ++l) {
         const LightKind kind = s_.light_kind[l];
         if (kind == LightKind::Ambient) continue;  // no shadows
-        const Vec3 lv = p_.light_v(l);
+        const Vec3 lv = shadow_light_[l];
         std::vector<Candidate> cands;
         std::vector<std::array<Vec3, 2>> ends;
         double budget = 0;  // rough image length of the shadow edges: the occluder's edges seen from the camera
@@ -753,7 +788,7 @@ bool BoundaryTerms::shadow_sample(int light, size_t cand, double lam, ShadowEdge
     const Vec3& tc = c_.tc;
     const MeshEdges& E = top.mesh(c.mesh).edges();
     const LightKind kind = s_.light_kind[light];
-    const Vec3 lv = p_.light_v(light);
+    const Vec3 lv = shadow_light_[light];
     out.light = light;
     out.occluder = c.mesh;
     out.e_rest = c.a + lam * (c.b - c.a);

@@ -9,6 +9,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
+import trimesh
 
 import torchigd
 from conftest import smooth_weight
@@ -114,20 +115,39 @@ def test_the_bunny_before_a_wall_matches_finite_differences_along_each_axis(key,
     assert ok, (grads, fds, diff, se)
 
 
-@pytest.mark.xfail(strict=True, reason="known bias (README, Limits): a face edge-on to a directional light")
-def test_a_face_edge_on_to_a_directional_light_inside_the_shadows_outline():
+def _icosphere_edge_on_to_a_sun():
     """An icosphere lit along a direction that lies in one of its faces' planes (to rounding), its
-    shadow on a wall seen alone: the shadow gradient reads 8 % low. Passing means the bias is gone
-    (then drop the xfail and the README's paragraph)."""
-    wall = scenes.wall()
+    shadow on a wall seen alone; moved along y."""
     cam = torchigd.Camera.look_at(eye=(0.0, 0.1, 2.4), target=(-0.55, -0.5, -0.45), fov=8.0, width=SIZE, height=SIZE)
-    meshes, lights = [scenes.sphere(0.3), wall], [torchigd.DirectionalLight((-0.8, -1.2, -2.0), 1.0)]
+    return [scenes.sphere(0.3), scenes.wall()], cam, [torchigd.DirectionalLight((-0.8, -1.2, -2.0), 1.0)], 1, 2.4
+
+
+def _box_under_a_sun_straight_down():
+    """A box on its own over a floor: its four sides are edge-on, its top and bottom edges project to
+    the same outline; moved along z (toward the camera)."""
+    box = trimesh.creation.box(extents=(0.4, 0.4, 0.4))
+    meshes = [torchigd.Mesh(box.vertices, box.faces, albedo=(0.7, 0.5, 0.4)),
+              scenes.quad((0, -0.5, 0), (2.0, 0, 0), (0, 0, 2.0), albedo=(0.6, 0.6, 0.55))]
+    cam = torchigd.Camera.look_at(eye=(0.9, 1.4, 2.0), target=(0.0, -0.4, 0.0), fov=30.0, width=SIZE, height=SIZE)
+    lights = [torchigd.DirectionalLight((0.0, -1.0, 0.0), 2.0), torchigd.AmbientLight(0.2)]
+    return meshes, cam, lights, 2, 2.6
+
+
+@pytest.mark.parametrize("scene", [_icosphere_edge_on_to_a_sun, _box_under_a_sun_straight_down])
+def test_a_face_edge_on_to_a_directional_light_keeps_the_shadow_gradient_unbiased(scene):
+    """Where the light lies in a face's plane, whether that face's edges are light contours and
+    whether a ray toward the light running along it is blocked where it leaves it are both decided
+    by rounding. Decided edge by edge, the icosphere's shadow gradient read 8 % low (0.0204 against
+    0.0222); the lit test cast from just outside the edge fixed it but made the box's bottom edges,
+    behind its edge-on sides, count as outline beside the top edges (z -57 %). The shadow edges are
+    now found with the light nudged off every such plane (kLightNudge)."""
+    meshes, cam, lights, axis, distance = scene()
     d = torch.zeros(2, 3, dtype=F64)
-    d[0, 1] = 1.0
-    quarter_pixel = 0.25 * pixel_world_size(cam, 2.4)
+    d[0, axis] = 1.0
+    quarter_pixel = 0.25 * pixel_world_size(cam, distance)
     grads, fds = _linearised_against_fd(meshes, cam, lights, "translation", d, quarter_pixel, range(6), range(100, 104))
     ok, diff, se = agree(grads, fds, rel=0.02)
-    print(f"edge-on face: auto {grads.mean():.5f}, FD {fds.mean():.5f} (error {diff / abs(fds.mean()):.1%})")
+    print(f"{scene.__name__}: auto {grads.mean():.5g}, FD {fds.mean():.5g} (error {diff / abs(fds.mean()):.1%}, se {se:.2g})")
     assert ok, (grads, fds, diff, se)
 
 
