@@ -88,6 +88,25 @@ struct Candidate {
     double s0 = 0, s1 = 1;     // image-linear parameter range within the filter's reach
     double weight = 0;         // primary and intersections: image length; shadow: angle subtended at the light
     double share = 1;          // primary: the factor its guide and tries put on its weight
+    // mesh edges only, copied from MeshEdges when the edge is kept (each sample would otherwise
+    // miss the cache on three scattered arrays): the opposite vertex of face `inside` (rest
+    // frame), the edge's faces and its full length
+    Vec3 opposite;
+    int64_t faces[2] = {-1, -1};
+    double feature = 0;
+    void take_neighbours(const MeshEdges& E) {
+        opposite = E.opposite_point(edge, inside);
+        faces[0] = E.face[2 * edge];
+        faces[1] = E.face[2 * edge + 1];
+        feature = length(E.end(edge, 1) - E.end(edge, 0));
+    }
+    SkipFaces own_faces() const {  // the faces a ray through the edge ignores
+        SkipFaces f;
+        f.mesh[0] = f.mesh[1] = mesh;
+        f.face[0] = faces[0];
+        f.face[1] = faces[1];
+        return f;
+    }
 };
 
 Vec3 pivot_of(const Settings& s, int m) { return ParamSet::load_vec(&s.pivots[3 * m]); }
@@ -123,14 +142,6 @@ Vec3 nudged_light(LightKind kind, const Vec3& lv, const TopLevel& top, const Set
         reach = std::max(reach, length(to_world(s, p, m, E.centre) - lv) + 0.5 * E.size);
     }
     return lv + (kLightNudge * reach) * ua;
-}
-
-SkipFaces edge_faces(const MeshEdges& E, int mesh, int64_t e) {
-    SkipFaces s;
-    s.mesh[0] = s.mesh[1] = mesh;
-    s.face[0] = E.face[2 * e];
-    s.face[1] = E.face[2 * e + 1];
-    return s;
 }
 
 // Whether something other than `skip` lies between `from` and `to`, nearer than the gap.
@@ -512,6 +523,7 @@ void BoundaryTerms::plan_primary() {
             c.b = E.end(e, 1);
             const Vec3 wa = to_world(s_, p_, m, c.a), wb = to_world(s_, p_, m, c.b);
             if (!frame_in_image(c_, wa, wb, s_.ray_eps(m), c)) return;
+            c.take_neighbours(E);
             cands.push_back(c);
             ends.push_back({wa, wb});
         });
@@ -564,14 +576,13 @@ bool BoundaryTerms::primary_at(size_t cand, double local, PrimaryEdgeSample& out
     const Mat3& Rc = c_.Rc;
     const Vec3& tc = c_.tc;
     const Candidate& c = primary_->cands[cand];
-    const MeshEdges& E = top.mesh(c.mesh).edges();
     const double lam = image_point(c, local, out.u, out.v);
     const Vec3 x = c.a + lam * (c.b - c.a);
     const Vec3 xw = to_world(s_, p_, c.mesh, x), xc = mul_t(Rc, xw - tc);
     const Projection pr = project(c_.intr, xc, Vec3{}, s_.grazing_cos);
     if (!pr.valid) return false;
     // outward normal: away from the image direction toward the covered side (the opposite vertex)
-    const Vec3 x3c = mul_t(Rc, to_world(s_, p_, c.mesh, E.opposite_point(c.edge, c.inside)) - tc) - xc;
+    const Vec3 x3c = mul_t(Rc, to_world(s_, p_, c.mesh, c.opposite) - tc) - xc;
     const double mi[2] = {pr.du[0] * x3c.x + pr.du[2] * x3c.z, pr.dv[1] * x3c.y + pr.dv[2] * x3c.z};
     const double tx = c.ub[0] - c.ua[0], ty = c.ub[1] - c.ua[1], tl = std::hypot(tx, ty);
     const double side = (ty * mi[0] - tx * mi[1]) / tl;
@@ -579,8 +590,8 @@ bool BoundaryTerms::primary_at(size_t cand, double local, PrimaryEdgeSample& out
     const double sgn = side > 0 ? -1.0 : 1.0;
     out.nu[0] = sgn * ty / tl;
     out.nu[1] = -sgn * tx / tl;
-    const SkipFaces own = edge_faces(E, c.mesh, c.edge);
-    const double gap = depth_gap(tc, xw, length(E.end(c.edge, 1) - E.end(c.edge, 0)));
+    const SkipFaces own = c.own_faces();
+    const double gap = depth_gap(tc, xw, c.feature);
     const double world_per_px = xc.z / std::min(c_.intr.fx, c_.intr.fy);
     auto ray_outside = [&](double px) {  // through the image point px pixels outside; unit camera depth
         return mul(Rc, camera_ray_dir(c_.intr, out.u + px * out.nu[0], out.v + px * out.nu[1]));
@@ -724,6 +735,7 @@ void BoundaryTerms::plan_shadows() {
                 if (!(c.weight > 0) || !std::isfinite(c.weight)) return;
                 const double cam_dist = std::max(length(to_world(s_, p_, m, mid) - c_.tc), s_.ray_eps(m));
                 budget += lp * c_.intr.fx / cam_dist;
+                c.take_neighbours(E);
                 cands.push_back(c);
                 ends.push_back({to_world(s_, p_, m, c.a), to_world(s_, p_, m, c.b)});
             });
@@ -786,15 +798,14 @@ bool BoundaryTerms::shadow_sample(int light, size_t cand, double lam, ShadowEdge
     const Candidate& c = shadow_[light]->cands[cand];
     const TopLevel& top = top_;
     const Vec3& tc = c_.tc;
-    const MeshEdges& E = top.mesh(c.mesh).edges();
     const LightKind kind = s_.light_kind[light];
     const Vec3 lv = shadow_light_[light];
     out.light = light;
     out.occluder = c.mesh;
     out.e_rest = c.a + lam * (c.b - c.a);
     out.edge_rest = c.b - c.a;
-    out.inward_rest = E.opposite_point(c.edge, c.inside) - out.e_rest;
-    const SkipFaces own = edge_faces(E, c.mesh, c.edge);
+    out.inward_rest = c.opposite - out.e_rest;
+    const SkipFaces own = c.own_faces();
     const double feature = length(out.edge_rest);
     const Vec3 ew = to_world(s_, p_, c.mesh, out.e_rest);
     // the ray from the light to the edge point, and where it starts

@@ -102,7 +102,17 @@ inline size_t for_each_contour(const MeshEdges& E, const Vec3& eye, bool point, 
         maybe.resize(static_cast<size_t>(E.size_edges()));
         for (int64_t e = 0; e < E.size_edges(); ++e) maybe[static_cast<size_t>(e)] = e;
     }
-    for (int64_t e : maybe) {
+    constexpr size_t kAhead = 8;  // candidates lie far apart in the edge arrays: their data is fetched ahead
+    for (size_t i = 0; i < maybe.size(); ++i) {
+        if (i + kAhead < maybe.size()) {
+            const size_t a = static_cast<size_t>(maybe[i + kAhead]);
+            __builtin_prefetch(&E.planes[a]);  // 64 bytes, not always in one line
+            __builtin_prefetch(reinterpret_cast<const char*>(E.planes.data() + a + 1) - 1);
+            __builtin_prefetch(&E.face[2 * a]);
+            __builtin_prefetch(&E.vertex[2 * a]);
+            __builtin_prefetch(&E.opposite[2 * a]);
+        }
+        const int64_t e = maybe[i];
         int inside;
         if (point ? is_contour_from_point(E, e, eye, inside) : is_contour_from_direction(E, e, eye, inside)) f(e, inside);
     }
