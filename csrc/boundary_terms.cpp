@@ -123,9 +123,11 @@ double depth_gap(const Vec3& from, const Vec3& to, double feature) {
     return kFloatGap * (max_abs(from) + max_abs(to) + length(to - from)) + kFeatureGap * feature;
 }
 
-// See kLightNudge. Two fixed unit directions; a directional light is turned toward the
-// one further from its own direction.
-Vec3 nudged_light(LightKind kind, const Vec3& lv, const TopLevel& top, const Settings& s, const ParamSet& p) {
+// See kLightNudge: the light that mesh m's shadow edges are found with. Two fixed unit
+// directions; a directional light is turned toward the one further from its own direction,
+// a point light moved by kLightNudge of its farthest distance from m's bounding sphere
+// (not the scene's: beside a large floor that would turn a small occluder's rays by far more).
+Vec3 nudged_light(LightKind kind, const Vec3& lv, const Settings& s, const ParamSet& p, int m, const MeshEdges& E) {
     static const Vec3 ua = (1.0 / std::sqrt(3.0 + 0.9)) * Vec3{1.0, 1.1, 1.3};
     static const Vec3 ub = (1.0 / std::sqrt(1.69 + 0.16 + 2.25)) * Vec3{-1.3, 0.4, 1.5};
     if (kind == LightKind::Directional) {
@@ -136,12 +138,38 @@ Vec3 nudged_light(LightKind kind, const Vec3& lv, const TopLevel& top, const Set
         const Vec3 side = u - dot(u, d) * d;
         return lv + (kLightNudge * len / length(side)) * side;
     }
-    double reach = 0;  // to the farthest point of any mesh's bounding sphere
-    for (int m = 0; m < top.num_meshes(); ++m) {
-        const MeshEdges& E = top.mesh(m).edges();
-        reach = std::max(reach, length(to_world(s, p, m, E.centre) - lv) + 0.5 * E.size);
-    }
+    const double reach = length(to_world(s, p, m, E.centre) - lv) + 0.5 * E.size;
     return lv + (kLightNudge * reach) * ua;
+}
+
+// The image's shadow edge lies where the rendered shadow rays, which leave a receiver point
+// p at p + eps n (hit_record.h: shadow_ray; n its geometric normal, toward the camera), graze
+// the occluder: eps / (n . u) from the geometric one along the ray toward the light (u, unit), then
+// eps back along -n. Moves the receiver record at xw (Embree's float hit) there, from the ray's
+// meeting with the face's plane in double (a float hit on a large face is coarse). A sample left on
+// the geometric edge sat off the rendered one by eps, about 1e-6 of the receiver's size: beside a
+// 1000-unit ground quad a small occluder's shadow gradient read half its finite differences. Where
+// the moved point leaves the face (a light grazing it) the record stays where it was.
+void on_rendered_shadow_edge(const TopLevel& top, const Settings& s, const ParamSet& p, const Vec3& origin,
+                             const Vec3& to_light, const Vec3& n, HitRecord& rec, Vec3& xw) {
+    const double len = length(to_light);
+    const Vec3 u = (1.0 / len) * to_light;
+    const double nu = dot(n, u);
+    if (!(len > 0) || !(nu > 0)) return;
+    const int m = rec.mesh;
+    const MeshBVH& mesh = top.mesh(m);
+    const Vec3 v0 = to_world(s, p, m, mesh.vertex(mesh.face(rec.face)[0]));
+    const Vec3 y = origin + (dot(n, v0 - origin) / nu) * u;
+    const double eps = s.ray_eps(m) + kFloatOffset * max_abs(y);
+    const Vec3 moved = y + (eps / nu) * u - eps * n;
+    const Vec3 x_rest = to_rest(s, p, m, moved);
+    double b1, b2;
+    barycentrics(mesh, rec.face, x_rest, b1, b2);
+    if (!(b1 >= 0 && b2 >= 0 && b1 + b2 <= 1)) return;
+    rec.x_rest = x_rest;
+    rec.b1 = static_cast<float>(b1);
+    rec.b2 = static_cast<float>(b2);
+    xw = moved;
 }
 
 // Whether something other than `skip` lies between `from` and `to`, nearer than the gap.
@@ -486,7 +514,8 @@ BoundaryTerms::BoundaryTerms(const TopLevel& top, const SampleContext& context, 
       intersection_(new EdgePlan) {
     for (int l = 0; l < p_.num_lights; ++l) {
         shadow_.emplace_back(new EdgePlan);
-        shadow_light_.push_back(nudged_light(s_.light_kind[l], p_.light_v(l), top_, s_, p_));
+        for (int m = 0; m < top_.num_meshes(); ++m)
+            shadow_light_.push_back(nudged_light(s_.light_kind[l], p_.light_v(l), s_, p_, m, top_.mesh(m).edges()));
     }
     if (s_.edge_spp <= 0) return;
     const bool shadows = s_.shadow_edges && s_.channels.rgb == 0;
@@ -704,7 +733,7 @@ void BoundaryTerms::plan_shadows() {
     for (int l = 0; l < p_.num_lights; ++l) {
         const LightKind kind = s_.light_kind[l];
         if (kind == LightKind::Ambient) continue;  // no shadows
-        const Vec3 lv = shadow_light_[l];
+        const Vec3* lights = &shadow_light_[static_cast<size_t>(l) * top.num_meshes()];
         std::vector<Candidate> cands;
         std::vector<std::array<Vec3, 2>> ends;
         double budget = 0;  // rough image length of the shadow edges: the occluder's edges seen from the camera
@@ -712,6 +741,7 @@ void BoundaryTerms::plan_shadows() {
             if (!Settings::selected(s_.shadow_meshes, m)) continue;
             const MeshEdges& E = top.mesh(m).edges();
             const Mat3 R = p_.mesh_R(m);
+            const Vec3 lv = lights[m];
             const Vec3 eye = to_rest(s_, p_, m, lv), along = mul_t(R, lv);  // the light in the rest frame
             const Vec3 eye_c = eye - E.centre;
             const bool point = kind == LightKind::Point;
@@ -799,7 +829,7 @@ bool BoundaryTerms::shadow_sample(int light, size_t cand, double lam, ShadowEdge
     const TopLevel& top = top_;
     const Vec3& tc = c_.tc;
     const LightKind kind = s_.light_kind[light];
-    const Vec3 lv = shadow_light_[light];
+    const Vec3 lv = shadow_light_[static_cast<size_t>(light) * top.num_meshes() + c.mesh];
     out.light = light;
     out.occluder = c.mesh;
     out.e_rest = c.a + lam * (c.b - c.a);
@@ -847,6 +877,7 @@ bool BoundaryTerms::shadow_sample(int light, size_t cand, double lam, ShadowEdge
     Vec3 xw, nw;
     if (!make_hit_record(top, s_, p_, h.mesh, h.face, h.b1, h.b2, y_approx - tc, out.receiver, xw, nw))
         return false;
+    on_rendered_shadow_edge(top, s_, p_, origin, -1.0 * dir, nw, out.receiver, xw);
     const ShadowGeometry g = shadow_geometry(out, c_);
     if (!g.ok) return false;  // the light and the camera on opposite sides of the receiver
     const Projection& pr = g.rec.proj;
