@@ -142,34 +142,49 @@ Vec3 nudged_light(LightKind kind, const Vec3& lv, const Settings& s, const Param
     return lv + (kLightNudge * reach) * ua;
 }
 
-// The image's shadow edge lies where the rendered shadow rays, which leave a receiver point
-// p at p + eps n (hit_record.h: shadow_ray; n its geometric normal, toward the camera), graze
-// the occluder: eps / (n . u) from the geometric one along the ray toward the light (u, unit), then
-// eps back along -n. Moves the receiver record at xw (Embree's float hit) there, from the ray's
-// meeting with the face's plane in double (a float hit on a large face is coarse). A sample left on
-// the geometric edge sat off the rendered one by eps, about 1e-6 of the receiver's size: beside a
-// 1000-unit ground quad a small occluder's shadow gradient read half its finite differences. Where
-// the moved point leaves the face (a light grazing it) the record stays where it was.
-void on_rendered_shadow_edge(const TopLevel& top, const Settings& s, const ParamSet& p, const Vec3& origin,
-                             const Vec3& to_light, const Vec3& n, HitRecord& rec, Vec3& xw) {
+// The image's shadow edge lies where the rendered shadow rays graze the occluder: a receiver
+// point p's ray leaves from its start point (p, or on a smooth mesh its terminator point) plus
+// eps n (hit_record.h: shadow_ray; n the geometric normal, toward the camera), so p sits where
+// that origin lies on the sample's ray from the light, not where the ray meets the face. Moves
+// the receiver record at xw (Embree's float hit) there, solved from the ray's meeting with the
+// face's plane in double (a float hit on a large face is coarse); the start point's offset from
+// p varies slowly over a face, so a smooth mesh takes three steps, a flat one one. A sample left
+// on the geometric edge sat off the rendered one: beside a 1000-unit ground quad (eps ~ 1e-6 of
+// its size) a small occluder's shadow gradient read half its finite differences, and on a
+// smooth low-poly sphere 10 % off. Where p would leave the face (a light grazing it) the record
+// stays where it was.
+void on_rendered_shadow_edge(const TopLevel& top, const Settings& s, const ParamSet& p, const MeshLook& look,
+                             const Vec3& origin, const Vec3& to_light, const Vec3& n, HitRecord& rec, Vec3& xw) {
     const double len = length(to_light);
     const Vec3 u = (1.0 / len) * to_light;
     const double nu = dot(n, u);
     if (!(len > 0) || !(nu > 0)) return;
     const int m = rec.mesh;
     const MeshBVH& mesh = top.mesh(m);
+    const Mat3 R = p.mesh_R(m);
+    const Vec3 pivot = pivot_of(s, m), t = p.mesh_t(m);
     const Vec3 v0 = to_world(s, p, m, mesh.vertex(mesh.face(rec.face)[0]));
-    const Vec3 y = origin + (dot(n, v0 - origin) / nu) * u;
-    const double eps = s.ray_eps(m) + kFloatOffset * max_abs(y);
-    const Vec3 moved = y + (eps / nu) * u - eps * n;
-    const Vec3 x_rest = to_rest(s, p, m, moved);
+    HitRecord at = rec;
+    Vec3 x = origin + (dot(n, v0 - origin) / nu) * u;  // where the ray meets the face's plane
+    for (int step = 0; step < (look.smooth() ? 3 : 1); ++step) {
+        at.x_rest = to_rest(s, p, m, x);
+        double b1, b2;
+        barycentrics(mesh, at.face, at.x_rest, b1, b2);
+        at.b1 = static_cast<float>(b1);
+        at.b2 = static_cast<float>(b2);
+        Vec3 ns_w, start;
+        shading_frame(mesh, look, at, R, pivot, t, x, n, ns_w, start);
+        const Vec3 lift = start + (s.ray_eps(m) + kFloatOffset * max_abs(x)) * n - x;  // p to its ray's origin
+        x = origin + (dot(n, v0 + lift - origin) / nu) * u - lift;
+    }
+    at.x_rest = to_rest(s, p, m, x);
     double b1, b2;
-    barycentrics(mesh, rec.face, x_rest, b1, b2);
+    barycentrics(mesh, at.face, at.x_rest, b1, b2);
     if (!(b1 >= 0 && b2 >= 0 && b1 + b2 <= 1)) return;
-    rec.x_rest = x_rest;
-    rec.b1 = static_cast<float>(b1);
-    rec.b2 = static_cast<float>(b2);
-    xw = moved;
+    at.b1 = static_cast<float>(b1);
+    at.b2 = static_cast<float>(b2);
+    rec = at;
+    xw = x;
 }
 
 // Whether something other than `skip` lies between `from` and `to`, nearer than the gap.
@@ -877,7 +892,7 @@ bool BoundaryTerms::shadow_sample(int light, size_t cand, double lam, ShadowEdge
     Vec3 xw, nw;
     if (!make_hit_record(top, s_, p_, h.mesh, h.face, h.b1, h.b2, y_approx - tc, out.receiver, xw, nw))
         return false;
-    on_rendered_shadow_edge(top, s_, p_, origin, -1.0 * dir, nw, out.receiver, xw);
+    on_rendered_shadow_edge(top, s_, p_, c_.look.of(h.mesh), origin, -1.0 * dir, nw, out.receiver, xw);
     const ShadowGeometry g = shadow_geometry(out, c_);
     if (!g.ok) return false;  // the light and the camera on opposite sides of the receiver
     const Projection& pr = g.rec.proj;

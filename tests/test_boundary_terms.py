@@ -151,21 +151,35 @@ def test_a_face_edge_on_to_a_directional_light_keeps_the_shadow_gradient_unbiase
     assert ok, (grads, fds, diff, se)
 
 
-def test_a_small_occluders_shadow_on_a_large_ground_quad_matches_finite_differences():
-    """A 0.05 sphere under a point light, its shadow on a ground quad 1000 units wide made of two
-    triangles. The rendered shadow rays leave the ground 1e-6 of its size off it, which moves the
-    shadow the image shows by about a seventh of a pixel here; the shadow samples sat on the
-    geometric edge (54 % low), and on a face that large Embree's float hit is coarse (12 % low)."""
-    meshes = [scenes.sphere(0.05), scenes.quad((0, -0.3, 0), (500.0, 0, 0), (0, 0, 500.0), albedo=(0.6, 0.6, 0.55))]
-    lights = [torchigd.PointLight((0.02, 0.5, 0.01), 1.0)]
+def _small_sphere_over_a_large_ground_quad():
+    """A ground quad 1000 units wide of two triangles: the rendered shadow rays leave it 1e-6 of its
+    size off it, which moves the shadow the image shows by about a seventh of a pixel, and Embree's
+    float hit on a face that large is coarse. Moved along x."""
+    ground = scenes.quad((0, -0.3, 0), (500.0, 0, 0), (0, 0, 500.0), albedo=(0.6, 0.6, 0.55))
     cam = torchigd.Camera.look_at(eye=(0.0, 0.6, 0.9), target=(0.0, -0.3, 0.0), fov=20.0, width=SIZE, height=SIZE)
+    return [scenes.sphere(0.05), ground], cam, [torchigd.PointLight((0.02, 0.5, 0.01), 1.0)], 0, 1.27
+
+
+def _small_sphere_over_a_smooth_low_poly_sphere():
+    """A smooth-shaded icosphere of 320 faces: its rendered shadow rays start from its terminator
+    points, off its flat faces. Moved along y."""
+    ball = trimesh.creation.icosphere(subdivisions=2, radius=0.5)
+    big = torchigd.Mesh(ball.vertices + np.array([0.0, -0.6, 0.0]), ball.faces, albedo=(0.6, 0.6, 0.55), smooth=True)
+    cam = torchigd.Camera.look_at(eye=(0.0, 0.6, 0.9), target=(0.0, -0.1, 0.0), fov=20.0, width=SIZE, height=SIZE)
+    return [scenes.sphere(0.05), big], cam, [torchigd.PointLight((0.15, 0.6, 0.1), 1.0)], 1, 1.14
+
+
+@pytest.mark.parametrize("scene", [_small_sphere_over_a_large_ground_quad, _small_sphere_over_a_smooth_low_poly_sphere])
+def test_a_shadow_sample_sits_on_the_shadow_edge_the_image_shows(scene):
+    """The shadow samples sat on the geometric shadow edge, off the one the rendered shadow rays
+    draw: over the large quad the gradient read 50 % low, over the smooth sphere 11 % low."""
+    meshes, cam, lights, axis, distance = scene()
     d = torch.zeros(2, 3, dtype=F64)
-    d[0, 0] = 1.0
-    quarter_pixel = 0.25 * pixel_world_size(cam, 1.27)
+    d[0, axis] = 1.0
+    quarter_pixel = 0.25 * pixel_world_size(cam, distance)
     grads, fds = _linearised_against_fd(meshes, cam, lights, "translation", d, quarter_pixel, range(12), range(100, 112))
     ok, diff, se = agree(grads, fds, rel=0.02)
-    print(f"small occluder over a large ground quad: auto {grads.mean():.5g}, FD {fds.mean():.5g} "
-          f"(error {diff / abs(fds.mean()):.1%}, se {se:.2g})")
+    print(f"{scene.__name__}: auto {grads.mean():.5g}, FD {fds.mean():.5g} (error {diff / abs(fds.mean()):.1%}, se {se:.2g})")
     assert ok, (grads, fds, diff, se)
 
 
