@@ -115,6 +115,20 @@ def test_the_bunny_before_a_wall_matches_finite_differences_along_each_axis(key,
     assert ok, (grads, fds, diff, se)
 
 
+def _moved_along_its_axis_matches_fd(scene, grad_seeds, fd_seeds):
+    """scene() gives meshes, camera, lights, the axis the first mesh moves along and the distance
+    that sets a pixel's size; its linearised loss's gradient must agree with finite differences."""
+    meshes, cam, lights, axis, distance = scene()
+    d = torch.zeros(2, 3, dtype=F64)
+    d[0, axis] = 1.0
+    quarter_pixel = 0.25 * pixel_world_size(cam, distance)
+    grads, fds = _linearised_against_fd(meshes, cam, lights, "translation", d, quarter_pixel, range(grad_seeds),
+                                        range(100, 100 + fd_seeds))
+    ok, diff, se = agree(grads, fds, rel=0.02)
+    print(f"{scene.__name__}: auto {grads.mean():.5g}, FD {fds.mean():.5g} (error {diff / abs(fds.mean()):.1%}, se {se:.2g})")
+    assert ok, (grads, fds, diff, se)
+
+
 def _icosphere_edge_on_to_a_sun():
     """An icosphere lit along a direction that lies in one of its faces' planes (to rounding), its
     shadow on a wall seen alone; moved along y."""
@@ -141,14 +155,7 @@ def test_a_face_edge_on_to_a_directional_light_keeps_the_shadow_gradient_unbiase
     0.0222); the lit test cast from just outside the edge fixed it but made the box's bottom edges,
     behind its edge-on sides, count as outline beside the top edges (z -57 %). The shadow edges are
     now found with the light nudged off every such plane (kLightNudge)."""
-    meshes, cam, lights, axis, distance = scene()
-    d = torch.zeros(2, 3, dtype=F64)
-    d[0, axis] = 1.0
-    quarter_pixel = 0.25 * pixel_world_size(cam, distance)
-    grads, fds = _linearised_against_fd(meshes, cam, lights, "translation", d, quarter_pixel, range(6), range(100, 104))
-    ok, diff, se = agree(grads, fds, rel=0.02)
-    print(f"{scene.__name__}: auto {grads.mean():.5g}, FD {fds.mean():.5g} (error {diff / abs(fds.mean()):.1%}, se {se:.2g})")
-    assert ok, (grads, fds, diff, se)
+    _moved_along_its_axis_matches_fd(scene, 6, 4)
 
 
 def _small_sphere_over_a_large_ground_quad():
@@ -173,14 +180,7 @@ def _small_sphere_over_a_smooth_low_poly_sphere():
 def test_a_shadow_sample_sits_on_the_shadow_edge_the_image_shows(scene):
     """The shadow samples sat on the geometric shadow edge, off the one the rendered shadow rays
     draw: over the large quad the gradient read 50 % low, over the smooth sphere 11 % low."""
-    meshes, cam, lights, axis, distance = scene()
-    d = torch.zeros(2, 3, dtype=F64)
-    d[0, axis] = 1.0
-    quarter_pixel = 0.25 * pixel_world_size(cam, distance)
-    grads, fds = _linearised_against_fd(meshes, cam, lights, "translation", d, quarter_pixel, range(12), range(100, 112))
-    ok, diff, se = agree(grads, fds, rel=0.02)
-    print(f"{scene.__name__}: auto {grads.mean():.5g}, FD {fds.mean():.5g} (error {diff / abs(fds.mean()):.1%}, se {se:.2g})")
-    assert ok, (grads, fds, diff, se)
+    _moved_along_its_axis_matches_fd(scene, 12, 12)
 
 
 def test_light_position_gradient_includes_the_moving_shadow():
