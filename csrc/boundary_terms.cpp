@@ -153,20 +153,23 @@ Vec3 nudged_light(LightKind kind, const Vec3& lv, const Settings& s, const Param
 // its size) a small occluder's shadow gradient read half its finite differences, and on a
 // smooth low-poly sphere 10 % off. Where p would leave the face (a light grazing it) the record
 // stays where it was.
-// The receiver point (world) whose rendered shadow ray leaves from the line origin + t u, solved
-// from the line's meeting with the plane of face `face` of mesh m (normal n, toward the camera).
-Vec3 rendered_edge_point(const TopLevel& top, const Settings& s, const ParamSet& p, const MeshLook& look, int m,
-                         uint32_t face, const Vec3& origin, const Vec3& u, const Vec3& n, HitRecord& at) {
+void on_rendered_shadow_edge(const TopLevel& top, const Settings& s, const ParamSet& p, const MeshLook& look,
+                             const Vec3& origin, const Vec3& to_light, const Vec3& n, HitRecord& rec, Vec3& xw) {
+    const double len = length(to_light);
+    const Vec3 u = (1.0 / len) * to_light;
+    const double nu = dot(n, u);
+    if (!(len > 0) || !(nu > 0)) return;
+    const int m = rec.mesh;
     const MeshBVH& mesh = top.mesh(m);
     const Mat3 R = p.mesh_R(m);
     const Vec3 pivot = pivot_of(s, m), t = p.mesh_t(m);
-    const Vec3 v0 = to_world(s, p, m, mesh.vertex(mesh.face(face)[0]));
-    const double nu = dot(n, u);
-    Vec3 x = origin + (dot(n, v0 - origin) / nu) * u;  // where the line meets the face's plane
+    const Vec3 v0 = to_world(s, p, m, mesh.vertex(mesh.face(rec.face)[0]));
+    HitRecord at = rec;
+    Vec3 x = origin + (dot(n, v0 - origin) / nu) * u;  // where the ray meets the face's plane
     for (int step = 0; step < (look.smooth() ? 3 : 1); ++step) {
         at.x_rest = to_rest(s, p, m, x);
         double b1, b2;
-        barycentrics(mesh, face, at.x_rest, b1, b2);
+        barycentrics(mesh, at.face, at.x_rest, b1, b2);
         at.b1 = static_cast<float>(b1);
         at.b2 = static_cast<float>(b2);
         Vec3 ns_w, start;
@@ -174,40 +177,14 @@ Vec3 rendered_edge_point(const TopLevel& top, const Settings& s, const ParamSet&
         const Vec3 lift = start + (s.ray_eps(m) + kFloatOffset * max_abs(x)) * n - x;  // p to its ray's origin
         x = origin + (dot(n, v0 + lift - origin) / nu) * u - lift;
     }
-    return x;
-}
-
-bool on_rendered_shadow_edge(const TopLevel& top, const Settings& s, const ParamSet& p, const MeshLook& look,
-                             const Vec3& origin, const Vec3& to_light, const Vec3& n, double feature,
-                             ShadowEdgeSample& q, Vec3& xw) {
-    HitRecord& rec = q.receiver;
-    const double len = length(to_light);
-    const Vec3 u = (1.0 / len) * to_light;
-    if (!(len > 0) || !(dot(n, u) > 0)) return false;
-    const int m = rec.mesh;
-    HitRecord at = rec;
-    const Vec3 x = rendered_edge_point(top, s, p, look, m, rec.face, origin, u, n, at);
     at.x_rest = to_rest(s, p, m, x);
     double b1, b2;
-    barycentrics(top.mesh(m), at.face, at.x_rest, b1, b2);
-    if (!(b1 >= 0 && b2 >= 0 && b1 + b2 <= 1)) return false;  // a light grazing the face: the record stays
+    barycentrics(mesh, at.face, at.x_rest, b1, b2);
+    if (!(b1 >= 0 && b2 >= 0 && b1 + b2 <= 1)) return;
     at.b1 = static_cast<float>(b1);
     at.b2 = static_cast<float>(b2);
     rec = at;
     xw = x;
-    if (!look.smooth()) return true;
-    // a smooth receiver: the edge point's motion per motion of the line, by central differences
-    const double h = 1e-4 * feature;
-    q.lifted = true;
-    for (int k = 0; k < 3; ++k) {
-        Vec3 w;
-        w[k] = h;
-        HitRecord scratch = rec;
-        const Vec3 a = rendered_edge_point(top, s, p, look, m, rec.face, origin + w, u, n, scratch);
-        const Vec3 b = rendered_edge_point(top, s, p, look, m, rec.face, origin - w, u, n, scratch);
-        for (int r = 0; r < 3; ++r) q.velocity_map.m[r][k] = (a[r] - b[r]) / (2 * h);
-    }
-    return true;
 }
 
 // Whether something other than `skip` lies between `from` and `to`, nearer than the gap.
@@ -440,13 +417,7 @@ struct ShadowGeometry {
     double t_img[2] = {0, 0};  // image tangent of the shadow edge per unit of the edge parameter
     double sign = 0;      // orients nu_lit (toward the shadow)
     double dL[3] = {0, 0, 0};
-    const Mat3* velocity_map = nullptr;  // a smooth receiver's (ShadowEdgeSample::velocity_map), else P_d
-    Vec3 project_on_receiver(const Vec3& v) const {  // along d
-        return velocity_map ? mul(*velocity_map, v) : v - (dot(n, v) / nd) * d;
-    }
-    Vec3 project_on_receiver_transposed(const Vec3& q) const {
-        return velocity_map ? mul_t(*velocity_map, q) : q - (dot(d, q) / nd) * n;
-    }
+    Vec3 project_on_receiver(const Vec3& v) const { return v - (dot(n, v) / nd) * d; }  // along d
 };
 
 ShadowGeometry shadow_geometry(const ShadowEdgeSample& q, const SampleContext& c) {
@@ -459,7 +430,6 @@ ShadowGeometry shadow_geometry(const ShadowEdgeSample& q, const SampleContext& c
     const Vec3 lv = p.light_v(q.light);
     g.e_w = to_world(s, p, q.occluder, q.e_rest);
     g.n = g.rec.nw;
-    if (q.lifted) g.velocity_map = &q.velocity_map;
     if (kind == LightKind::Point) {
         g.d = g.e_w - lv;
         const double dd = dot(g.d, g.d);
@@ -922,8 +892,7 @@ bool BoundaryTerms::shadow_sample(int light, size_t cand, double lam, ShadowEdge
     Vec3 xw, nw;
     if (!make_hit_record(top, s_, p_, h.mesh, h.face, h.b1, h.b2, y_approx - tc, out.receiver, xw, nw))
         return false;
-    out.lifted = false;  // unless on_rendered_shadow_edge moves the record onto a smooth receiver's edge
-    on_rendered_shadow_edge(top, s_, p_, c_.look.of(h.mesh), origin, -1.0 * dir, nw, feature, out, xw);
+    on_rendered_shadow_edge(top, s_, p_, c_.look.of(h.mesh), origin, -1.0 * dir, nw, out.receiver, xw);
     const ShadowGeometry g = shadow_geometry(out, c_);
     if (!g.ok) return false;  // the light and the camera on opposite sides of the receiver
     const Projection& pr = g.rec.proj;
@@ -1020,7 +989,7 @@ void BoundaryTerms::add_gradient(const double* grad_image, ParamSet& out) const 
         if (k == 0) return;
         // contribution k * cross(D pi delta, t_img) = Q . delta, delta = P_d w
         const Vec3 Q = (k * g.t_img[1]) * g.du_w + (-k * g.t_img[0]) * g.dv_w;
-        const Vec3 r = g.project_on_receiver_transposed(Q);  // P_d^T Q
+        const Vec3 r = Q - (dot(g.d, Q) / g.nd) * g.n;  // P_d^T Q
         const LightKind kind = s_.light_kind[q.light];
         if (kind == LightKind::Point) {
             for (int i = 0; i < 3; ++i) out.light_vec[3 * q.light + i] += (1 - g.s) * r[i];

@@ -49,10 +49,6 @@ struct ShadowEdgeSample {
     Vec3 inward_rest;  // from e toward the occluder's side of the edge (rest frame)
     HitRecord receiver;  // lit side of the shadow edge, normal facing the camera
     double weight = 0;   // 1 / (pdf * count), per unit of the edge parameter
-    // A smooth receiver's rendered shadow edge lies on its terminator points' surface, not its face:
-    // how the edge point moves per motion of the shadow ray (else the oblique projection along it)
-    bool lifted = false;
-    Mat3 velocity_map;
 };
 
 struct EdgeCounts {
