@@ -29,7 +29,7 @@ constexpr double kOutsideFloat = 1e-7;
 constexpr double kOutsidePx = 1e-3;
 constexpr double kOutsideShadowOffsets = 10.0;
 // The shadow edges are found and traced with each light moved by kLightNudge (of a
-// directional light's direction, of the scene's farthest distance from a point light)
+// directional light's direction, of a point light's farthest distance from the occluder)
 // along a fixed direction, off every axis and diagonal. Where a light lies in a face's plane (a
 // sun straight down on a box's sides) the face is edge-on: whether its edges are light
 // contours and whether a ray toward the light that runs along it is blocked where it
@@ -165,24 +165,25 @@ void on_rendered_shadow_edge(const TopLevel& top, const Settings& s, const Param
     const Vec3 pivot = pivot_of(s, m), t = p.mesh_t(m);
     const Vec3 v0 = to_world(s, p, m, mesh.vertex(mesh.face(rec.face)[0]));
     HitRecord at = rec;
-    Vec3 x = origin + (dot(n, v0 - origin) / nu) * u;  // where the ray meets the face's plane
-    for (int step = 0; step < (look.smooth() ? 3 : 1); ++step) {
+    auto place = [&](const Vec3& x) {  // `at` at world point x of its face's plane: whether x lies in the face
         at.x_rest = to_rest(s, p, m, x);
         double b1, b2;
         barycentrics(mesh, at.face, at.x_rest, b1, b2);
         at.b1 = static_cast<float>(b1);
         at.b2 = static_cast<float>(b2);
-        Vec3 ns_w, start;
-        shading_frame(mesh, look, at, R, pivot, t, x, n, ns_w, start);
+        return b1 >= 0 && b2 >= 0 && b1 + b2 <= 1;
+    };
+    Vec3 x = origin + (dot(n, v0 - origin) / nu) * u;  // where the ray meets the face's plane
+    for (int step = 0; step < (look.smooth() ? 3 : 1); ++step) {
+        Vec3 ns_w, start = x;  // a flat mesh's rays start at the point itself
+        if (look.smooth()) {
+            place(x);
+            shading_frame(mesh, look, at, R, pivot, t, x, n, ns_w, start);
+        }
         const Vec3 lift = start + (s.ray_eps(m) + kFloatOffset * max_abs(x)) * n - x;  // p to its ray's origin
         x = origin + (dot(n, v0 + lift - origin) / nu) * u - lift;
     }
-    at.x_rest = to_rest(s, p, m, x);
-    double b1, b2;
-    barycentrics(mesh, at.face, at.x_rest, b1, b2);
-    if (!(b1 >= 0 && b2 >= 0 && b1 + b2 <= 1)) return;
-    at.b1 = static_cast<float>(b1);
-    at.b2 = static_cast<float>(b2);
+    if (!place(x)) return;
     rec = at;
     xw = x;
 }
@@ -527,11 +528,7 @@ BoundaryTerms::BoundaryTerms(const TopLevel& top, const SampleContext& context, 
                              const DepthGuide* guide)
     : top_(top), c_(context), s_(context.s), p_(context.p), poll_(poll), guide_(guide), primary_(new EdgePlan),
       intersection_(new EdgePlan) {
-    for (int l = 0; l < p_.num_lights; ++l) {
-        shadow_.emplace_back(new EdgePlan);
-        for (int m = 0; m < top_.num_meshes(); ++m)
-            shadow_light_.push_back(nudged_light(s_.light_kind[l], p_.light_v(l), s_, p_, m, top_.mesh(m).edges()));
-    }
+    for (int l = 0; l < p_.num_lights; ++l) shadow_.emplace_back(new EdgePlan);
     if (s_.edge_spp <= 0) return;
     const bool shadows = s_.shadow_edges && s_.channels.rgb == 0;
     // the plans are independent (camera contours, intersection curves, light contours): one thread each
@@ -745,10 +742,11 @@ bool BoundaryTerms::make_intersection(int64_t k, IntersectionSample& out) const 
 
 void BoundaryTerms::plan_shadows() {
     const TopLevel& top = top_;
+    shadow_light_.resize(static_cast<size_t>(p_.num_lights) * top.num_meshes());
     for (int l = 0; l < p_.num_lights; ++l) {
         const LightKind kind = s_.light_kind[l];
         if (kind == LightKind::Ambient) continue;  // no shadows
-        const Vec3* lights = &shadow_light_[static_cast<size_t>(l) * top.num_meshes()];
+        Vec3* lights = &shadow_light_[static_cast<size_t>(l) * top.num_meshes()];
         std::vector<Candidate> cands;
         std::vector<std::array<Vec3, 2>> ends;
         double budget = 0;  // rough image length of the shadow edges: the occluder's edges seen from the camera
@@ -756,7 +754,7 @@ void BoundaryTerms::plan_shadows() {
             if (!Settings::selected(s_.shadow_meshes, m)) continue;
             const MeshEdges& E = top.mesh(m).edges();
             const Mat3 R = p_.mesh_R(m);
-            const Vec3 lv = lights[m];
+            const Vec3 lv = lights[m] = nudged_light(kind, p_.light_v(l), s_, p_, m, E);
             const Vec3 eye = to_rest(s_, p_, m, lv), along = mul_t(R, lv);  // the light in the rest frame
             const Vec3 eye_c = eye - E.centre;
             const bool point = kind == LightKind::Point;

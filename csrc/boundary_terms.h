@@ -103,7 +103,7 @@ class BoundaryTerms {
     const DepthGuide* guide_;
     std::unique_ptr<EdgePlan> primary_, intersection_;
     std::vector<std::unique_ptr<EdgePlan>> shadow_;  // one per light
-    std::vector<Vec3> shadow_light_;  // per light and mesh, the light its shadow edges are found with (kLightNudge)
+    std::vector<Vec3> shadow_light_;  // per light and shadowing mesh, the light its shadow edges are found with (plan_shadows)
 };
 
 }  // namespace tigd
