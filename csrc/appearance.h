@@ -133,4 +133,29 @@ inline Vec3 terminator_point(const Vec3& p, const Vec3 v[3], const float* corner
     return dot(q - p, n_geom) > 0 ? q : p;
 }
 
+// The derivative of terminator_point along a direction `dp` in the face's plane (same arguments):
+// q = p - sum_k b_k h_k n_k, h_k = (p - v_k).n_k, so dq = dp - sum_k (db_k h_k + b_k n_k.dp) n_k,
+// with db_k from the barycentrics' gradients on the face. The rendered shadow edge on a smooth
+// mesh is where these points meet the shadow boundary, and this maps its motion (boundary_terms).
+inline Vec3 terminator_point_derivative(const Vec3& p, const Vec3 v[3], const float* corner_normal, uint32_t f,
+                                        double b1, double b2, const Vec3& n_geom, const Vec3& dp) {
+    const float* cn = corner_normal + static_cast<size_t>(f) * 9;
+    const double b[3] = {1.0 - b1 - b2, b1, b2};
+    const Vec3 e1 = v[1] - v[0], e2 = v[2] - v[0], N = cross(e1, e2);
+    const double NN = dot(N, N);
+    if (!(NN > 0)) return dp;
+    double db[3];
+    db[1] = dot(cross(e2, N), dp) / NN;
+    db[2] = dot(cross(N, e1), dp) / NN;
+    db[0] = -db[1] - db[2];
+    Vec3 q, dq = dp;
+    for (int k = 0; k < 3; ++k) {
+        const Vec3 n{cn[3 * k], cn[3 * k + 1], cn[3 * k + 2]};
+        const double h = dot(p - v[k], n);
+        q += b[k] * (p - h * n);
+        dq = dq - (db[k] * h + b[k] * dot(n, dp)) * n;
+    }
+    return dot(q - p, n_geom) > 0 ? dq : dp;
+}
+
 }  // namespace tigd

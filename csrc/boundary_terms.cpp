@@ -142,6 +142,15 @@ Vec3 nudged_light(LightKind kind, const Vec3& lv, const Settings& s, const Param
     return lv + (kLightNudge * reach) * ua;
 }
 
+// Whether faces f and g of `mesh` share a vertex id (a seam's copies do not).
+bool share_a_vertex(const MeshBVH& mesh, uint32_t f, uint32_t g) {
+    const uint32_t *a = mesh.face(f), *b = mesh.face(g);
+    for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j)
+            if (a[i] == b[j]) return true;
+    return false;
+}
+
 // The image's shadow edge lies where the rendered shadow rays graze the occluder: a receiver
 // point p's ray leaves from its start point (p, or on a smooth mesh its terminator point) plus
 // eps n (hit_record.h: shadow_ray; n the geometric normal, toward the camera), so p sits where
@@ -151,39 +160,56 @@ Vec3 nudged_light(LightKind kind, const Vec3& lv, const Settings& s, const Param
 // p varies slowly over a face, so a smooth mesh takes three steps, a flat one one. A sample left
 // on the geometric edge sat off the rendered one: beside a 1000-unit ground quad (eps ~ 1e-6 of
 // its size) a small occluder's shadow gradient read half its finite differences, and on a
-// smooth low-poly sphere 10 % off. Where p would leave the face (a light grazing it) the record
-// stays where it was.
+// smooth low-poly sphere 10 % off. Where p would leave the face it is solved again on the face
+// beside it that the ray finds; failing that (a light grazing it) the record stays where it was.
 void on_rendered_shadow_edge(const TopLevel& top, const Settings& s, const ParamSet& p, const MeshLook& look,
-                             const Vec3& origin, const Vec3& to_light, const Vec3& n, HitRecord& rec, Vec3& xw) {
+                             const Vec3& origin, const Vec3& to_light, HitRecord& rec, Vec3& xw, Vec3& nw) {
     const double len = length(to_light);
     const Vec3 u = (1.0 / len) * to_light;
-    const double nu = dot(n, u);
-    if (!(len > 0) || !(nu > 0)) return;
+    if (!(len > 0)) return;
     const int m = rec.mesh;
     const MeshBVH& mesh = top.mesh(m);
     const Mat3 R = p.mesh_R(m);
     const Vec3 pivot = pivot_of(s, m), t = p.mesh_t(m);
-    const Vec3 v0 = to_world(s, p, m, mesh.vertex(mesh.face(rec.face)[0]));
-    HitRecord at = rec;
-    auto place = [&](const Vec3& x) {  // `at` at world point x of its face's plane: whether x lies in the face
-        at.x_rest = to_rest(s, p, m, x);
-        double b1, b2;
-        barycentrics(mesh, at.face, at.x_rest, b1, b2);
-        at.b1 = static_cast<float>(b1);
-        at.b2 = static_cast<float>(b2);
-        return b1 >= 0 && b2 >= 0 && b1 + b2 <= 1;
-    };
-    Vec3 x = origin + (dot(n, v0 - origin) / nu) * u;  // where the ray meets the face's plane
-    for (int step = 0; step < (look.smooth() ? 3 : 1); ++step) {
-        Vec3 ns_w, start = x;  // a flat mesh's rays start at the point itself
-        if (look.smooth()) {
-            place(x);
-            shading_frame(mesh, look, at, R, pivot, t, x, n, ns_w, start);
+    Vec3 lift;  // the last step's offset from p to its ray's origin
+    // on the face of `at` (normal n): the point whose ray origin lies on the sample's ray; whether it lies in the face
+    auto solve = [&](HitRecord& at, const Vec3& n, Vec3& x) {
+        const double nu = dot(n, u);
+        if (!(nu > 0)) return false;
+        const Vec3 v0 = to_world(s, p, m, mesh.vertex(mesh.face(at.face)[0]));
+        auto place = [&](const Vec3& y) {  // `at` at world point y of its face's plane: whether y lies in the face
+            at.x_rest = to_rest(s, p, m, y);
+            double b1, b2;
+            barycentrics(mesh, at.face, at.x_rest, b1, b2);
+            at.b1 = static_cast<float>(b1);
+            at.b2 = static_cast<float>(b2);
+            return b1 >= 0 && b2 >= 0 && b1 + b2 <= 1;
+        };
+        x = origin + (dot(n, v0 - origin) / nu) * u;  // where the ray meets the face's plane
+        for (int step = 0; step < (look.smooth() ? 3 : 1); ++step) {
+            Vec3 ns_w, start = x;  // a flat mesh's rays start at the point itself
+            if (look.smooth()) {
+                place(x);
+                shading_frame(mesh, look, at, R, pivot, t, x, n, ns_w, start);
+            }
+            lift = shadow_ray_origin(s, m, x, n, start) - x;
+            x = origin + (dot(n, v0 + lift - origin) / nu) * u - lift;
         }
-        const Vec3 lift = start + (s.ray_eps(m) + kFloatOffset * max_abs(x)) * n - x;  // p to its ray's origin
-        x = origin + (dot(n, v0 + lift - origin) / nu) * u - lift;
+        return place(x);
+    };
+    HitRecord at = rec;
+    Vec3 x;
+    if (!solve(at, nw, x)) {
+        // the rendered edge lies on another face (by up to a pixel on a coarse smooth mesh, whose
+        // terminator points stand off its faces): the sample's ray shifted by the lift meets it there
+        // (a face beside the first: not the occluder, when it is the same mesh)
+        const SingleHit h = first_hit(top, origin - lift, -1.0 * u, 0.0, INFINITY);
+        Vec3 xn, nn;
+        if (!h.hit || static_cast<int>(h.mesh) != m || h.face == rec.face || !share_a_vertex(mesh, h.face, rec.face) ||
+            !make_hit_record(top, s, p, h.mesh, h.face, h.b1, h.b2, -1.0 * nw, at, xn, nn) || !solve(at, nn, x))
+            return;
+        nw = nn;
     }
-    if (!place(x)) return;
     rec = at;
     xw = x;
 }
@@ -407,7 +433,10 @@ bool surface_record(const TopLevel& top, const SampleContext& c, int m, uint32_t
 // point light y = p + s d with d = e - p; from a directional light
 // y = e + s d with d its unit direction. Its velocity relative to the
 // receiver is the oblique projection P_d (along d, onto the receiver's
-// plane) of  e_coef * de + (the light's own motion) - dy_R.
+// plane) of  e_coef * de + (the light's own motion) - dy_R. On a smooth
+// receiver the image's edge is where the shadow rays' start points (the
+// terminator points, off the face) meet the boundary: its map M solves
+// J dx = w + alpha d for dx in the face's plane, J their derivative over it.
 struct ShadowGeometry {
     bool ok = false;
     SampleEval rec;       // the receiver point
@@ -418,8 +447,41 @@ struct ShadowGeometry {
     double t_img[2] = {0, 0};  // image tangent of the shadow edge per unit of the edge parameter
     double sign = 0;      // orients nu_lit (toward the shadow)
     double dL[3] = {0, 0, 0};
-    Vec3 project_on_receiver(const Vec3& v) const { return v - (dot(n, v) / nd) * d; }  // along d
+    bool mapped = false;  // a smooth receiver: M = t1 ra^T + t2 rb^T in place of P_d
+    Vec3 t1, t2, ra, rb;
+    Vec3 project_on_receiver(const Vec3& v) const {  // P_d v, or M v
+        return mapped ? dot(ra, v) * t1 + dot(rb, v) * t2 : v - (dot(n, v) / nd) * d;
+    }
+    Vec3 project_on_receiver_t(const Vec3& Q) const {  // its transpose
+        return mapped ? dot(t1, Q) * ra + dot(t2, Q) * rb : Q - (dot(d, Q) / nd) * n;
+    }
 };
+
+// M for a smooth receiver (see ShadowGeometry): with dx = a t1 + b t2 (the face's plane),
+// [J t1, J t2, -d] (a, b, alpha) = w, solved by Cramer's rule. False where it is singular.
+bool map_on_smooth_receiver(const HitRecord& rec, const MeshBVH& mesh, const MeshLook& look, const Mat3& R,
+                            ShadowGeometry& g) {
+    const uint32_t* fv = mesh.face(rec.face);
+    const Vec3 v[3] = {mesh.vertex(fv[0]), mesh.vertex(fv[1]), mesh.vertex(fv[2])};
+    const Vec3 e1 = v[1] - v[0];
+    const double l1 = length(e1);
+    if (!(l1 > 0)) return false;
+    const Vec3 t1 = (1.0 / l1) * e1, t2 = cross(rec.n_rest, t1);
+    auto J = [&](const Vec3& dp) {
+        return mul(R, terminator_point_derivative(rec.x_rest, v, look.corner_normal, rec.face, rec.b1, rec.b2,
+                                                  rec.n_rest, dp));
+    };
+    const Vec3 a1 = J(t1), a2 = J(t2), a3 = -1.0 * g.d;
+    const Vec3 c23 = cross(a2, a3), c31 = cross(a3, a1);
+    const double det = dot(a1, c23);
+    if (!(std::fabs(det) > 0)) return false;
+    g.t1 = mul(R, t1);
+    g.t2 = mul(R, t2);
+    g.ra = (1.0 / det) * c23;
+    g.rb = (1.0 / det) * c31;
+    g.mapped = true;
+    return true;
+}
 
 ShadowGeometry shadow_geometry(const ShadowEdgeSample& q, const SampleContext& c) {
     const Settings& s = c.s;
@@ -431,21 +493,33 @@ ShadowGeometry shadow_geometry(const ShadowEdgeSample& q, const SampleContext& c
     const Vec3 lv = p.light_v(q.light);
     g.e_w = to_world(s, p, q.occluder, q.e_rest);
     g.n = g.rec.nw;
+    const int R = q.receiver.mesh;
+    const MeshLook& look = c.look.of(R);
+    // the point of the sample's ray the receiver's rendered shadow ray leaves from (on_rendered_shadow_edge):
+    // on a flat receiver its point itself, on a smooth one up to a pixel off it
+    Vec3 on_ray = g.rec.xw;
+    if (look.smooth()) {
+        Vec3 ns_w, start;
+        const Mat3 Rr = p.mesh_R(R);
+        shading_frame(*c.meshes[R], look, q.receiver, Rr, pivot_of(s, R), p.mesh_t(R), g.rec.xw, g.n, ns_w, start);
+        on_ray = shadow_ray_origin(s, R, g.rec.xw, g.n, start);
+    }
     if (kind == LightKind::Point) {
         g.d = g.e_w - lv;
         const double dd = dot(g.d, g.d);
         if (!(dd > 0)) return g;
-        g.s = dot(g.rec.xw - lv, g.d) / dd;
+        g.s = dot(on_ray - lv, g.d) / dd;
         g.e_coef = g.s;
     } else {
         const double len = length(lv);
         if (!(len > 0)) return g;
         g.d = (1.0 / len) * lv;
-        g.s = dot(g.rec.xw - g.e_w, g.d);
+        g.s = dot(on_ray - g.e_w, g.d);
         g.e_coef = 1.0;
     }
     g.nd = dot(g.n, g.d);
     if (g.nd == 0) return g;
+    if (look.smooth() && !map_on_smooth_receiver(q.receiver, *c.meshes[R], look, p.mesh_R(R), g)) return g;
     const Mat3 Ro = p.mesh_R(q.occluder);
     const Projection& pr = g.rec.proj;
     g.du_w = mul(c.Rc, Vec3{pr.du[0], pr.du[1], pr.du[2]});
@@ -457,7 +531,6 @@ ShadowGeometry shadow_geometry(const ShadowEdgeSample& q, const SampleContext& c
     const double cr = dot(g.du_w, m3) * g.t_img[1] - dot(g.dv_w, m3) * g.t_img[0];
     if (!(std::fabs(cr) > 0)) return g;
     g.sign = cr > 0 ? 1.0 : -1.0;
-    const int R = q.receiver.mesh;
     const double lt = light_value(kind, g.rec.xw, g.rec.ns_w, lv, s.light_rmin(R));
     for (int ch = 0; ch < 3; ++ch)
         g.dL[ch] = albedo_of(c, R, ch) * g.rec.base[ch] * p.light_I[3 * q.light + ch] * lt;
@@ -890,7 +963,7 @@ bool BoundaryTerms::shadow_sample(int light, size_t cand, double lam, ShadowEdge
     Vec3 xw, nw;
     if (!make_hit_record(top, s_, p_, h.mesh, h.face, h.b1, h.b2, y_approx - tc, out.receiver, xw, nw))
         return false;
-    on_rendered_shadow_edge(top, s_, p_, c_.look.of(h.mesh), origin, -1.0 * dir, nw, out.receiver, xw);
+    on_rendered_shadow_edge(top, s_, p_, c_.look.of(h.mesh), origin, -1.0 * dir, out.receiver, xw, nw);
     const ShadowGeometry g = shadow_geometry(out, c_);
     if (!g.ok) return false;  // the light and the camera on opposite sides of the receiver
     const Projection& pr = g.rec.proj;
@@ -899,15 +972,16 @@ bool BoundaryTerms::shadow_sample(int light, size_t cand, double lam, ShadowEdge
         return false;
     SkipFaces receiver;
     receiver.mesh[0] = static_cast<int>(h.mesh);
-    receiver.face[0] = h.face;
+    receiver.face[0] = out.receiver.face;
     if (hidden(top, tc, xw, depth_gap(tc, xw, feature), receiver)) return false;  // the lit side must be visible
     // and so must the shadowed side: a shadow hidden behind its own occluder (a
     // light beside the camera) is no boundary in the image, the occlusion term covers it
     const Vec3 origin_in = kind == LightKind::Point ? lv : ew + (toward * offset) * side;
     const Vec3 dir_in = kind == LightKind::Point ? ray + (toward * offset) * side : ray;
-    const double t_in = dot(nw, xw - origin_in) / dot(nw, dir_in);
-    if (!(t_in > 0) || !std::isfinite(t_in)) return false;
-    const Vec3 y_in = origin_in + t_in * dir_in;
+    const double t_in = dot(nw, xw - origin_in) / dot(nw, dir_in), t_out = dot(nw, xw - origin) / dot(nw, dir);
+    if (!(t_in > 0) || !std::isfinite(t_in) || !std::isfinite(t_out)) return false;
+    // the two rays' gap on the face's plane, taken across the edge where the image shows it
+    const Vec3 y_in = xw + (origin_in + t_in * dir_in) - (origin + t_out * dir);
     return !hidden(top, tc, y_in, depth_gap(tc, y_in, feature), receiver);
 }
 
@@ -987,7 +1061,7 @@ void BoundaryTerms::add_gradient(const double* grad_image, ParamSet& out) const 
         if (k == 0) return;
         // contribution k * cross(D pi delta, t_img) = Q . delta, delta = P_d w
         const Vec3 Q = (k * g.t_img[1]) * g.du_w + (-k * g.t_img[0]) * g.dv_w;
-        const Vec3 r = Q - (dot(g.d, Q) / g.nd) * g.n;  // P_d^T Q
+        const Vec3 r = g.project_on_receiver_t(Q);  // P_d^T Q
         const LightKind kind = s_.light_kind[q.light];
         if (kind == LightKind::Point) {
             for (int i = 0; i < 3; ++i) out.light_vec[3 * q.light + i] += (1 - g.s) * r[i];

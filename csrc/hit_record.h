@@ -65,6 +65,13 @@ struct ShadowRay {
 // normal faces the light but the flat face does not (a smooth mesh's shadow
 // terminator), the ray starts past its own face's plane, so that the face
 // cannot shadow itself.
+// Where the shadow rays of a surface point xw (normal nw) leave: `start` (xw, or its terminator
+// point on a smooth mesh) off the surface by more than float32 rounding of the hit.
+inline Vec3 shadow_ray_origin(const Settings& s, int m, const Vec3& xw, const Vec3& nw, const Vec3& start) {
+    const double scale = std::max({std::fabs(xw.x), std::fabs(xw.y), std::fabs(xw.z)});
+    return start + (s.ray_eps(m) + kFloatOffset * scale) * nw;
+}
+
 inline ShadowRay shadow_ray(const Settings& s, const ParamSet& p, int m, int l, const Vec3& xw, const Vec3& nw,
                             const Vec3& ns_w, const Vec3& start) {
     ShadowRay r;
@@ -76,8 +83,7 @@ inline ShadowRay shadow_ray(const Settings& s, const ParamSet& p, int m, int l, 
     const Vec3 vec = p.light_v(l);
     const Vec3 to_light = kind == LightKind::Point ? vec - xw : -vec;
     if (!(dot(ns_w, to_light) > 0)) return r;
-    const double scale = std::max({std::fabs(xw.x), std::fabs(xw.y), std::fabs(xw.z)});
-    r.origin = start + (s.ray_eps(m) + kFloatOffset * scale) * nw;
+    r.origin = shadow_ray_origin(s, m, xw, nw, start);
     shadow_ray_to(kind, vec, r.origin, r.dir, r.tfar, kShadowRayEnd);
     r.needed = true;
     if (dot(nw, to_light) > 0) return r;

@@ -80,13 +80,13 @@ def test_reverse_and_forward_modes_are_adjoint():
     assert boundary_r == pytest.approx(boundary_f, rel=1e-9)
 
 
-def _linearised_against_fd(meshes, cam, lights, key, d, h, grad_seeds, fd_seeds):
-    """Gradients (terms="auto", edge_spp 32) and central differences at step h of the loss
+def _linearised_against_fd(meshes, cam, lights, key, d, h, grad_seeds, fd_seeds, grad_spp=16):
+    """Gradients (terms="auto", edge_spp 2 * grad_spp) and central differences at step h of the loss
     mean(img²) linearised at the rest pose (it weighs the bright surfaces beside the silhouettes)."""
     img = torchigd.render(meshes, cam, {}, lights=lights, spp=256, seed=9).double()
     w = 2 * img / img.numel()
     args = (meshes, cam, lights, key, d)
-    return (scalar_grad(*args, w, spp=16, seeds=grad_seeds, edge_spp=32),
+    return (scalar_grad(*args, w, spp=grad_spp, seeds=grad_seeds, edge_spp=2 * grad_spp),
             scalar_fd(*args, h, w, spp=512, seeds=fd_seeds))
 
 
@@ -115,16 +115,17 @@ def test_the_bunny_before_a_wall_matches_finite_differences_along_each_axis(key,
     assert ok, (grads, fds, diff, se)
 
 
-def _moved_along_its_axis_matches_fd(scene, grad_seeds, fd_seeds):
+def _moved_along_its_axis_matches_fd(scene, grad_seeds, fd_seeds, rel=0.02, grad_spp=16):
     """scene() gives meshes, camera, lights, the axis the first mesh moves along and the distance
-    that sets a pixel's size; its linearised loss's gradient must agree with finite differences."""
+    that sets a pixel's size; its linearised loss's gradient must agree with finite differences
+    (within rel of them plus three standard errors)."""
     meshes, cam, lights, axis, distance = scene()
     d = torch.zeros(2, 3, dtype=F64)
     d[0, axis] = 1.0
     quarter_pixel = 0.25 * pixel_world_size(cam, distance)
     grads, fds = _linearised_against_fd(meshes, cam, lights, "translation", d, quarter_pixel, range(grad_seeds),
-                                        range(100, 100 + fd_seeds))
-    ok, diff, se = agree(grads, fds, rel=0.02)
+                                        range(100, 100 + fd_seeds), grad_spp)
+    ok, diff, se = agree(grads, fds, rel=rel)
     print(f"{scene.__name__}: auto {grads.mean():.5g}, FD {fds.mean():.5g} (error {diff / abs(fds.mean()):.1%}, se {se:.2g})")
     assert ok, (grads, fds, diff, se)
 
@@ -167,13 +168,13 @@ def _small_sphere_over_a_large_ground_quad():
     return [scenes.sphere(0.05), ground], cam, [torchigd.PointLight((0.02, 0.5, 0.01), 1.0)], 0, 1.27
 
 
-def _small_sphere_over_a_smooth_low_poly_sphere():
+def _small_sphere_over_a_smooth_low_poly_sphere(axis=1):
     """A smooth-shaded icosphere of 320 faces: its rendered shadow rays start from its terminator
-    points, off its flat faces. Moved along y."""
+    points, off its flat faces by up to a pixel. Moved along y."""
     ball = trimesh.creation.icosphere(subdivisions=2, radius=0.5)
     big = torchigd.Mesh(ball.vertices + np.array([0.0, -0.6, 0.0]), ball.faces, albedo=(0.6, 0.6, 0.55), smooth=True)
     cam = torchigd.Camera.look_at(eye=(0.0, 0.6, 0.9), target=(0.0, -0.1, 0.0), fov=20.0, width=SIZE, height=SIZE)
-    return [scenes.sphere(0.05), big], cam, [torchigd.PointLight((0.15, 0.6, 0.1), 1.0)], 1, 1.14
+    return [scenes.sphere(0.05), big], cam, [torchigd.PointLight((0.15, 0.6, 0.1), 1.0)], axis, 1.14
 
 
 @pytest.mark.parametrize("scene", [_small_sphere_over_a_large_ground_quad, _small_sphere_over_a_smooth_low_poly_sphere])
@@ -181,6 +182,24 @@ def test_a_shadow_sample_sits_on_the_shadow_edge_the_image_shows(scene):
     """The shadow samples sat on the geometric shadow edge, off the one the rendered shadow rays
     draw: over the large quad the gradient read 50 % low, over the smooth sphere 11 % low."""
     _moved_along_its_axis_matches_fd(scene, 12, 12)
+
+
+def _small_sphere_over_a_smooth_low_poly_sphere_moved_along_z():
+    """The smooth-sphere scene moved along z, where the rendered edge's motion differs most from
+    the geometric one's."""
+    return _small_sphere_over_a_smooth_low_poly_sphere(axis=2)
+
+
+def test_a_shadow_edge_on_a_smooth_receiver_moves_as_the_image_shows_it():
+    """On a smooth receiver the image's shadow edge is where the terminator points, which stand off
+    the faces and tilt against them, meet the shadow boundary. Its motion is the map that solves
+    J dx = w + alpha d (J: the terminator point's derivative over the face), not the oblique
+    projection onto the face (z read 7.7 % high); the line's motion is taken where the rendered
+    ray leaves (2 % high at the point itself), and the test that the shadowed side is visible is
+    made beside the rendered edge, not a pixel away at the geometric one (2 % high). Finite
+    differences at a quarter pixel; tolerance 1 % plus three standard errors."""
+    _moved_along_its_axis_matches_fd(_small_sphere_over_a_smooth_low_poly_sphere_moved_along_z, 32, 32,
+                                     rel=0.01, grad_spp=64)
 
 
 def test_light_position_gradient_includes_the_moving_shadow():
