@@ -201,9 +201,12 @@ void on_rendered_shadow_edge(const TopLevel& top, const Settings& s, const Param
     Vec3 x;
     if (!solve(at, nw, x)) {
         // the rendered edge lies on another face (by up to a pixel on a coarse smooth mesh, whose
-        // terminator points stand off its faces): the sample's ray shifted by the lift meets it there
-        // (a face beside the first: not the occluder, when it is the same mesh)
-        const SingleHit h = first_hit(top, origin - lift, -1.0 * u, 0.0, INFINITY);
+        // terminator points stand off its faces): the sample's ray shifted by the lift meets it there.
+        // Traced across a short stretch about x, not from the ray's origin: from a directional
+        // light's, at the occluder's edge, the shifted ray hits the occluder; and a face beside the
+        // first only (on one mesh the occluder's faces are no receiver)
+        const double reach = 4 * length(lift) + s.ray_eps(m);
+        const SingleHit h = first_hit(top, x + reach * u, -1.0 * u, 0.0, 2 * reach);
         Vec3 xn, nn;
         if (!h.hit || static_cast<int>(h.mesh) != m || h.face == rec.face || !share_a_vertex(mesh, h.face, rec.face) ||
             !make_hit_record(top, s, p, h.mesh, h.face, h.b1, h.b2, -1.0 * nw, at, xn, nn) || !solve(at, nn, x))

@@ -168,13 +168,14 @@ def _small_sphere_over_a_large_ground_quad():
     return [scenes.sphere(0.05), ground], cam, [torchigd.PointLight((0.02, 0.5, 0.01), 1.0)], 0, 1.27
 
 
-def _small_sphere_over_a_smooth_low_poly_sphere(axis=1):
+def _small_sphere_over_a_smooth_low_poly_sphere(axis=1, lights=None):
     """A smooth-shaded icosphere of 320 faces: its rendered shadow rays start from its terminator
     points, off its flat faces by up to a pixel. Moved along y."""
     ball = trimesh.creation.icosphere(subdivisions=2, radius=0.5)
     big = torchigd.Mesh(ball.vertices + np.array([0.0, -0.6, 0.0]), ball.faces, albedo=(0.6, 0.6, 0.55), smooth=True)
     cam = torchigd.Camera.look_at(eye=(0.0, 0.6, 0.9), target=(0.0, -0.1, 0.0), fov=20.0, width=SIZE, height=SIZE)
-    return [scenes.sphere(0.05), big], cam, [torchigd.PointLight((0.15, 0.6, 0.1), 1.0)], axis, 1.14
+    lights = lights or [torchigd.PointLight((0.15, 0.6, 0.1), 1.0)]
+    return [scenes.sphere(0.05), big], cam, lights, axis, 1.14
 
 
 @pytest.mark.parametrize("scene", [_small_sphere_over_a_large_ground_quad, _small_sphere_over_a_smooth_low_poly_sphere])
@@ -190,16 +191,25 @@ def _small_sphere_over_a_smooth_low_poly_sphere_moved_along_z():
     return _small_sphere_over_a_smooth_low_poly_sphere(axis=2)
 
 
-def test_a_shadow_edge_on_a_smooth_receiver_moves_as_the_image_shows_it():
+def _small_sphere_over_a_smooth_low_poly_sphere_under_a_sun_moved_along_z():
+    """The same under a directional light (its samples' rays start at the occluder's edge)."""
+    sun = [torchigd.DirectionalLight((-0.5, -1.0, -0.3), 1.5), torchigd.AmbientLight(0.1)]
+    return _small_sphere_over_a_smooth_low_poly_sphere(axis=2, lights=sun)
+
+
+@pytest.mark.parametrize("scene", [_small_sphere_over_a_smooth_low_poly_sphere_moved_along_z,
+                                   _small_sphere_over_a_smooth_low_poly_sphere_under_a_sun_moved_along_z])
+def test_a_shadow_edge_on_a_smooth_receiver_moves_as_the_image_shows_it(scene):
     """On a smooth receiver the image's shadow edge is where the terminator points, which stand off
     the faces and tilt against them, meet the shadow boundary. Its motion is the map that solves
     J dx = w + alpha d (J: the terminator point's derivative over the face), not the oblique
     projection onto the face (z read 7.7 % high); the line's motion is taken where the rendered
     ray leaves (2 % high at the point itself), and the test that the shadowed side is visible is
-    made beside the rendered edge, not a pixel away at the geometric one (2 % high). Finite
-    differences at a quarter pixel; tolerance 1 % plus three standard errors."""
-    _moved_along_its_axis_matches_fd(_small_sphere_over_a_smooth_low_poly_sphere_moved_along_z, 32, 32,
-                                     rel=0.01, grad_spp=64)
+    made beside the rendered edge, not a pixel away at the geometric one (2 % high). Under the sun
+    (3.6 % high before), where a tenth of the rendered edge points lie on the face beside the
+    geometric hit's, those are solved there (1.3 % low when left at the hit). Finite differences
+    at a quarter pixel; tolerance 1 % plus three standard errors."""
+    _moved_along_its_axis_matches_fd(scene, 32, 32, rel=0.01, grad_spp=64)
 
 
 def test_light_position_gradient_includes_the_moving_shadow():
