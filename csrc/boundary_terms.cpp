@@ -25,8 +25,12 @@ namespace {
 constexpr double kOutsideFloat = 1e-7;
 // Where the surface so found behind a silhouette touches the edge point (within
 // kOutsideShadowOffsets shadow-ray offsets), B is looked up that far out instead:
-// its shadow ray must not start inside F. kOutsidePx is the least image offset then.
+// its shadow ray must not start inside F. kOutsidePx is the least image offset then,
+// kOutsideMaxPx the most: shadow offsets grow with the coordinates (kFloatOffset), and
+// a 1-unit scene 2000 units from the origin had B looked up 30 px out, no longer the
+// value beside the edge (its camera-edge term read a third of its finite differences).
 constexpr double kOutsidePx = 1e-3;
+constexpr double kOutsideMaxPx = 0.05;
 constexpr double kOutsideShadowOffsets = 10.0;
 // The shadow edges are found and traced with each light moved by kLightNudge (of a
 // directional light's direction, of a point light's farthest distance from the occluder)
@@ -499,14 +503,15 @@ ShadowGeometry shadow_geometry(const ShadowEdgeSample& q, const SampleContext& c
     const int R = q.receiver.mesh;
     const MeshLook& look = c.look.of(R);
     // the point of the sample's ray the receiver's rendered shadow ray leaves from (on_rendered_shadow_edge):
-    // on a flat receiver its point itself, on a smooth one up to a pixel off it
-    Vec3 on_ray = g.rec.xw;
+    // eps off a flat receiver's point (2 % of a 1-unit scene's size 2000 units from the origin), up
+    // to a pixel off a smooth one's
+    Vec3 start = g.rec.xw;
     if (look.smooth()) {
-        Vec3 ns_w, start;
-        const Mat3 Rr = p.mesh_R(R);
-        shading_frame(*c.meshes[R], look, q.receiver, Rr, pivot_of(s, R), p.mesh_t(R), g.rec.xw, g.n, ns_w, start);
-        on_ray = shadow_ray_origin(s, R, g.rec.xw, g.n, start);
+        Vec3 ns_w;
+        shading_frame(*c.meshes[R], look, q.receiver, p.mesh_R(R), pivot_of(s, R), p.mesh_t(R), g.rec.xw, g.n, ns_w,
+                      start);
     }
+    const Vec3 on_ray = shadow_ray_origin(s, R, g.rec.xw, g.n, start);
     if (kind == LightKind::Point) {
         g.d = g.e_w - lv;
         const double dd = dot(g.d, g.d);
@@ -722,7 +727,7 @@ bool BoundaryTerms::primary_at(size_t cand, double local, PrimaryEdgeSample& out
     Vec3 dir = ray_outside(kOutsideFloat * (max_abs(tc) + max_abs(xw)) / world_per_px);  // see kOutsideFloat
     SingleHit h = first_hit_except(top, tc, dir, xc.z + gap, INFINITY, own);
     if (h.hit && h.t - xc.z < shadow_offsets) {  // B touches F: see kOutsideShadowOffsets
-        dir = ray_outside(std::max(kOutsidePx, shadow_offsets / world_per_px));
+        dir = ray_outside(std::clamp(shadow_offsets / world_per_px, kOutsidePx, kOutsideMaxPx));
         h = first_hit_except(top, tc, dir, xc.z + gap, INFINITY, own);
     }
     if (!h.hit) return false;  // background behind: A_B - b = 0

@@ -212,6 +212,31 @@ def test_a_shadow_edge_on_a_smooth_receiver_moves_as_the_image_shows_it(scene):
     _moved_along_its_axis_matches_fd(scene, 32, 32, rel=0.01, grad_spp=64)
 
 
+def _small_sphere_over_a_smooth_sphere_far_from_the_origin():
+    """The smooth-sphere scene under the sun, everything moved 2000 units up and 1000 back: shadow
+    offsets grow with the coordinates (2 % of the scene's size here). Moved along z."""
+    far = np.array([0.0, 2000.0, -1000.0])
+    ball = trimesh.creation.icosphere(subdivisions=2, radius=0.5)
+    small = trimesh.creation.icosphere(subdivisions=4, radius=0.05)
+    meshes = [torchigd.Mesh(small.vertices + far, small.faces, albedo=(0.7, 0.7, 0.8)),
+              torchigd.Mesh(ball.vertices + np.array([0.0, -0.6, 0.0]) + far, ball.faces, albedo=(0.6, 0.6, 0.55),
+                            smooth=True)]
+    cam = torchigd.Camera.look_at(eye=tuple(far + (0.0, 0.6, 0.9)), target=tuple(far + (0.0, -0.1, 0.0)), fov=20.0,
+                                  width=SIZE, height=SIZE)
+    return meshes, cam, [torchigd.DirectionalLight((-0.5, -1.0, -0.3), 1.5)], 2, 1.14
+
+
+def test_a_scene_far_from_the_origin_keeps_its_camera_edge_gradient():
+    """Where the surface behind a silhouette lies within ten shadow offsets of it, B is looked up
+    that far outside; 2000 units from the origin that was 30 px, no longer the value beside the
+    edge, and the gradient read -0.0119 against -0.0258 (-0.0051 before the smooth-receiver fixes;
+    at the origin it agrees). Now at most
+    kOutsideMaxPx. Float32 quantises the translated vertices to 1/13 of the finite differences'
+    step here, so the tolerance is 5 %."""
+    _moved_along_its_axis_matches_fd(_small_sphere_over_a_smooth_sphere_far_from_the_origin, 8, 8, rel=0.05,
+                                     grad_spp=32)
+
+
 def test_light_position_gradient_includes_the_moving_shadow():
     sc = scenes.sphere_floor(SIZE)
     w = smooth_weight(SIZE, SIZE, seed=4)
