@@ -165,12 +165,13 @@ bool share_a_vertex(const MeshBVH& mesh, uint32_t f, uint32_t g) {
 // on the geometric edge sat off the rendered one: beside a 1000-unit ground quad (eps ~ 1e-6 of
 // its size) a small occluder's shadow gradient read half its finite differences, and on a
 // smooth low-poly sphere 10 % off. Where p would leave the face it is solved again on the face
-// beside it that the ray finds; failing that (a light grazing it) the record stays where it was.
-void on_rendered_shadow_edge(const TopLevel& top, const Settings& s, const ParamSet& p, const MeshLook& look,
+// beside it that the ray finds; if it lies on neither, false: the image has no moving shadow edge
+// there. Where no such face is found (a light grazing it) the record stays where it was.
+bool on_rendered_shadow_edge(const TopLevel& top, const Settings& s, const ParamSet& p, const MeshLook& look,
                              const Vec3& origin, const Vec3& to_light, HitRecord& rec, Vec3& xw, Vec3& nw) {
     const double len = length(to_light);
     const Vec3 u = (1.0 / len) * to_light;
-    if (!(len > 0)) return;
+    if (!(len > 0)) return true;
     const int m = rec.mesh;
     const MeshBVH& mesh = top.mesh(m);
     const Mat3 R = p.mesh_R(m);
@@ -206,19 +207,23 @@ void on_rendered_shadow_edge(const TopLevel& top, const Settings& s, const Param
     if (!solve(at, nw, x)) {
         // the rendered edge lies on another face (by up to a pixel on a coarse smooth mesh, whose
         // terminator points stand off its faces): the sample's ray shifted by the lift meets it there.
-        // Traced across a short stretch about x, not from the ray's origin: from a directional
-        // light's, at the occluder's edge, the shifted ray hits the occluder; and a face beside the
-        // first only (on one mesh the occluder's faces are no receiver)
+        // Traced across a short stretch about x toward the light, from below: the receiver is the
+        // nearest surface there (from above, an occluder closer than the stretch was hit); and a
+        // face beside the first only (on one mesh the occluder's faces are no receiver)
         const double reach = 4 * length(lift) + s.ray_eps(m);
-        const SingleHit h = first_hit(top, x + reach * u, -1.0 * u, 0.0, 2 * reach);
+        const SingleHit h = first_hit(top, x - reach * u, u, 0.0, 2 * reach);
         Vec3 xn, nn;
         if (!h.hit || static_cast<int>(h.mesh) != m || h.face == rec.face || !share_a_vertex(mesh, h.face, rec.face) ||
-            !make_hit_record(top, s, p, h.mesh, h.face, h.b1, h.b2, -1.0 * nw, at, xn, nn) || !solve(at, nn, x))
-            return;
+            !make_hit_record(top, s, p, h.mesh, h.face, h.b1, h.b2, -1.0 * nw, at, xn, nn))
+            return true;  // not found: left where Embree put it
+        // on neither face: a flat mesh's faces lift their rays along different normals, so the
+        // image's shadow edge steps along the face edge between them, which does not move
+        if (!solve(at, nn, x)) return false;
         nw = nn;
     }
     rec = at;
     xw = x;
+    return true;
 }
 
 // Whether something other than `skip` lies between `from` and `to`, nearer than the gap.
@@ -971,7 +976,8 @@ bool BoundaryTerms::shadow_sample(int light, size_t cand, double lam, ShadowEdge
     Vec3 xw, nw;
     if (!make_hit_record(top, s_, p_, h.mesh, h.face, h.b1, h.b2, y_approx - tc, out.receiver, xw, nw))
         return false;
-    on_rendered_shadow_edge(top, s_, p_, c_.look.of(h.mesh), origin, -1.0 * dir, out.receiver, xw, nw);
+    if (!on_rendered_shadow_edge(top, s_, p_, c_.look.of(h.mesh), origin, -1.0 * dir, out.receiver, xw, nw))
+        return false;  // no moving shadow edge in the image there
     const ShadowGeometry g = shadow_geometry(out, c_);
     if (!g.ok) return false;  // the light and the camera on opposite sides of the receiver
     const Projection& pr = g.rec.proj;

@@ -237,6 +237,24 @@ def test_a_scene_far_from_the_origin_keeps_its_camera_edge_gradient():
                                      grad_spp=32)
 
 
+def _small_sphere_over_a_flat_low_poly_sphere_moved_along_z():
+    """The small sphere over the 320-face icosphere flat-shaded, under the point light; moved along z."""
+    ball = trimesh.creation.icosphere(subdivisions=2, radius=0.5)
+    big = torchigd.Mesh(ball.vertices + np.array([0.0, -0.6, 0.0]), ball.faces, albedo=(0.6, 0.6, 0.55))
+    cam = torchigd.Camera.look_at(eye=(0.0, 0.6, 0.9), target=(0.0, -0.1, 0.0), fov=20.0, width=SIZE, height=SIZE)
+    return [scenes.sphere(0.05), big], cam, [torchigd.PointLight((0.15, 0.6, 0.1), 1.0)], 2, 1.14
+
+
+def test_a_shadow_edge_that_steps_at_a_face_edge_gets_no_samples_there(kernel_constant):
+    """Shadow rays leave a flat receiver along each face's own normal, so with a large offset (here
+    0.02, as 2000 units from the origin) the image's shadow edge steps along the face edges it
+    crosses: there it runs along the face edge, which does not move. A sample whose rendered point
+    lies on neither face sat at the geometric edge, a few pixels off (6 % high)."""
+    kernel_constant("RAY_EPS_REL", 0.012)
+    _moved_along_its_axis_matches_fd(_small_sphere_over_a_flat_low_poly_sphere_moved_along_z, 16, 16,
+                                     grad_spp=32)
+
+
 def test_light_position_gradient_includes_the_moving_shadow():
     sc = scenes.sphere_floor(SIZE)
     w = smooth_weight(SIZE, SIZE, seed=4)
