@@ -148,14 +148,13 @@ inline Vec3 terminator_point_derivative(const Vec3& p, const Vec3 v[3], const fl
     db[1] = dot(cross(e2, N), dp) / NN;
     db[2] = dot(cross(N, e1), dp) / NN;
     db[0] = -db[1] - db[2];
-    Vec3 q, dq = dp;
+    if (!(dot(terminator_point(p, v, corner_normal, f, b1, b2, n_geom) - p, n_geom) > 0)) return dp;  // q = p there
+    Vec3 dq = dp;
     for (int k = 0; k < 3; ++k) {
         const Vec3 n{cn[3 * k], cn[3 * k + 1], cn[3 * k + 2]};
-        const double h = dot(p - v[k], n);
-        q += b[k] * (p - h * n);
-        dq = dq - (db[k] * h + b[k] * dot(n, dp)) * n;
+        dq = dq - (db[k] * dot(p - v[k], n) + b[k] * dot(n, dp)) * n;
     }
-    return dot(q - p, n_geom) > 0 ? dq : dp;
+    return dq;
 }
 
 }  // namespace tigd

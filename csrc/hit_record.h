@@ -58,13 +58,6 @@ struct ShadowRay {
     float tnear = 0, tfar = 0;
 };
 
-// The shadow ray of a hit on mesh m at world point xw with geometric normal
-// nw (facing the camera) and shading normal ns_w; `start` is where it starts
-// before the offset (the hit, or its terminator point on a smooth mesh).
-// Off the surface by more than float32 rounding of the hit. Where the shading
-// normal faces the light but the flat face does not (a smooth mesh's shadow
-// terminator), the ray starts past its own face's plane, so that the face
-// cannot shadow itself.
 // Where the shadow rays of a surface point xw (normal nw) leave: `start` (xw, or its terminator
 // point on a smooth mesh) off the surface by more than float32 rounding of the hit.
 inline Vec3 shadow_ray_origin(const Settings& s, int m, const Vec3& xw, const Vec3& nw, const Vec3& start) {
@@ -72,6 +65,13 @@ inline Vec3 shadow_ray_origin(const Settings& s, int m, const Vec3& xw, const Ve
     return start + (s.ray_eps(m) + kFloatOffset * scale) * nw;
 }
 
+// The shadow ray of a hit on mesh m at world point xw with geometric normal
+// nw (facing the camera) and shading normal ns_w; `start` is where it starts
+// before the offset (the hit, or its terminator point on a smooth mesh).
+// Off the surface by more than float32 rounding of the hit. Where the shading
+// normal faces the light but the flat face does not (a smooth mesh's shadow
+// terminator), the ray starts past its own face's plane, so that the face
+// cannot shadow itself.
 inline ShadowRay shadow_ray(const Settings& s, const ParamSet& p, int m, int l, const Vec3& xw, const Vec3& nw,
                             const Vec3& ns_w, const Vec3& start) {
     ShadowRay r;

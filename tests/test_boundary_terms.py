@@ -168,14 +168,17 @@ def _small_sphere_over_a_large_ground_quad():
     return [scenes.sphere(0.05), ground], cam, [torchigd.PointLight((0.02, 0.5, 0.01), 1.0)], 0, 1.27
 
 
-def _small_sphere_over_a_smooth_low_poly_sphere(axis=1, lights=None):
+def _small_sphere_over_a_smooth_low_poly_sphere(axis=1, lights=None, smooth=True, far=(0.0, 0.0, 0.0)):
     """A smooth-shaded icosphere of 320 faces: its rendered shadow rays start from its terminator
-    points, off its flat faces by up to a pixel. Moved along y."""
+    points, off its flat faces by up to a pixel. Moved along y. `far`: everything moved by it."""
+    far = np.asarray(far, float)
     ball = trimesh.creation.icosphere(subdivisions=2, radius=0.5)
-    big = torchigd.Mesh(ball.vertices + np.array([0.0, -0.6, 0.0]), ball.faces, albedo=(0.6, 0.6, 0.55), smooth=True)
-    cam = torchigd.Camera.look_at(eye=(0.0, 0.6, 0.9), target=(0.0, -0.1, 0.0), fov=20.0, width=SIZE, height=SIZE)
-    lights = lights or [torchigd.PointLight((0.15, 0.6, 0.1), 1.0)]
-    return [scenes.sphere(0.05), big], cam, lights, axis, 1.14
+    big = torchigd.Mesh(ball.vertices + np.array([0.0, -0.6, 0.0]) + far, ball.faces, albedo=(0.6, 0.6, 0.55),
+                        smooth=smooth)
+    cam = torchigd.Camera.look_at(eye=tuple(far + (0.0, 0.6, 0.9)), target=tuple(far + (0.0, -0.1, 0.0)), fov=20.0,
+                                  width=SIZE, height=SIZE)
+    lights = lights or [torchigd.PointLight(tuple(far + (0.15, 0.6, 0.1)), 1.0)]
+    return [scenes.sphere(0.05, centre=far), big], cam, lights, axis, 1.14
 
 
 @pytest.mark.parametrize("scene", [_small_sphere_over_a_large_ground_quad, _small_sphere_over_a_smooth_low_poly_sphere])
@@ -191,9 +194,12 @@ def _small_sphere_over_a_smooth_low_poly_sphere_moved_along_z():
     return _small_sphere_over_a_smooth_low_poly_sphere(axis=2)
 
 
+SUN = (-0.5, -1.0, -0.3)
+
+
 def _small_sphere_over_a_smooth_low_poly_sphere_under_a_sun_moved_along_z():
     """The same under a directional light (its samples' rays start at the occluder's edge)."""
-    sun = [torchigd.DirectionalLight((-0.5, -1.0, -0.3), 1.5), torchigd.AmbientLight(0.1)]
+    sun = [torchigd.DirectionalLight(SUN, 1.5), torchigd.AmbientLight(0.1)]
     return _small_sphere_over_a_smooth_low_poly_sphere(axis=2, lights=sun)
 
 
@@ -215,23 +221,15 @@ def test_a_shadow_edge_on_a_smooth_receiver_moves_as_the_image_shows_it(scene):
 def _small_sphere_over_a_smooth_sphere_far_from_the_origin():
     """The smooth-sphere scene under the sun, everything moved 2000 units up and 1000 back: shadow
     offsets grow with the coordinates (2 % of the scene's size here). Moved along z."""
-    far = np.array([0.0, 2000.0, -1000.0])
-    ball = trimesh.creation.icosphere(subdivisions=2, radius=0.5)
-    small = trimesh.creation.icosphere(subdivisions=4, radius=0.05)
-    meshes = [torchigd.Mesh(small.vertices + far, small.faces, albedo=(0.7, 0.7, 0.8)),
-              torchigd.Mesh(ball.vertices + np.array([0.0, -0.6, 0.0]) + far, ball.faces, albedo=(0.6, 0.6, 0.55),
-                            smooth=True)]
-    cam = torchigd.Camera.look_at(eye=tuple(far + (0.0, 0.6, 0.9)), target=tuple(far + (0.0, -0.1, 0.0)), fov=20.0,
-                                  width=SIZE, height=SIZE)
-    return meshes, cam, [torchigd.DirectionalLight((-0.5, -1.0, -0.3), 1.5)], 2, 1.14
+    return _small_sphere_over_a_smooth_low_poly_sphere(axis=2, lights=[torchigd.DirectionalLight(SUN, 1.5)],
+                                                       far=(0.0, 2000.0, -1000.0))
 
 
 def test_a_scene_far_from_the_origin_keeps_its_camera_edge_gradient():
     """Where the surface behind a silhouette lies within ten shadow offsets of it, B is looked up
     that far outside; 2000 units from the origin that was 30 px, no longer the value beside the
     edge, and the gradient read -0.0119 against -0.0258 (-0.0051 before the smooth-receiver fixes;
-    at the origin it agrees). Now at most
-    kOutsideMaxPx. Float32 quantises the translated vertices to 1/13 of the finite differences'
+    at the origin it agrees). Now at most kOutsideMaxPx. Float32 quantises the translated vertices to 1/13 of the finite differences'
     step here, so the tolerance is 5 %."""
     _moved_along_its_axis_matches_fd(_small_sphere_over_a_smooth_sphere_far_from_the_origin, 8, 8, rel=0.05,
                                      grad_spp=32)
@@ -239,10 +237,7 @@ def test_a_scene_far_from_the_origin_keeps_its_camera_edge_gradient():
 
 def _small_sphere_over_a_flat_low_poly_sphere_moved_along_z():
     """The small sphere over the 320-face icosphere flat-shaded, under the point light; moved along z."""
-    ball = trimesh.creation.icosphere(subdivisions=2, radius=0.5)
-    big = torchigd.Mesh(ball.vertices + np.array([0.0, -0.6, 0.0]), ball.faces, albedo=(0.6, 0.6, 0.55))
-    cam = torchigd.Camera.look_at(eye=(0.0, 0.6, 0.9), target=(0.0, -0.1, 0.0), fov=20.0, width=SIZE, height=SIZE)
-    return [scenes.sphere(0.05), big], cam, [torchigd.PointLight((0.15, 0.6, 0.1), 1.0)], 2, 1.14
+    return _small_sphere_over_a_smooth_low_poly_sphere(axis=2, smooth=False)
 
 
 def test_a_shadow_edge_that_steps_at_a_face_edge_gets_no_samples_there(kernel_constant):
