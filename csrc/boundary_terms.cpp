@@ -52,6 +52,7 @@ constexpr double kFeatureGap = 1e-4;
 // The points where the two surfaces of an intersection curve are shaded lie this
 // many shadow-ray offsets off the curve (divided by the sine of their angle).
 constexpr double kSideOffsets = 20.0;
+constexpr double kBandMargin = 0.25;  // see make_intersection: how far outside the dark band, in eps / sin
 constexpr int64_t kMaxSamples = int64_t{1} << 24;
 // Shadow samples per unit of budget (the occluder edges' projected length times
 // edge_spp): a third or less of them reach a receiver visible from the camera,
@@ -810,7 +811,13 @@ bool BoundaryTerms::make_intersection(int64_t k, IntersectionSample& out) const 
     const double sin_angle = length(tangent);
     if (!(sin_angle > 1e-6)) return false;
     const double eps = s_.shadow_offset(q);
-    const double off = std::min(kSideOffsets * eps / std::max(sin_angle, 0.1), 0.25 * feature);
+    // Within eps / sin of the curve the lifted shadow origins lie inside the other mesh: the image is
+    // dark there on both sides, and its jumps are at that band's edges, which move with the curve.
+    // Far from the origin the band outgrows a quarter of the segment: the sides are then taken just
+    // outside it (else both read dark and the sample gives nothing: the sunk sphere 600 units out
+    // read half its finite differences).
+    const double band = (std::fabs(dot(nw[0], nw[1])) + kBandMargin) * eps / sin_angle;
+    const double off = std::max(std::min(kSideOffsets * eps / std::max(sin_angle, 0.1), 0.25 * feature), band);
     bool contributes = false;
     for (int i = 0; i < 2; ++i) {
         const Vec3& other = nw[1 - i];

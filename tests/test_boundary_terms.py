@@ -235,6 +235,28 @@ def test_a_scene_far_from_the_origin_keeps_its_camera_edge_gradient():
                                      grad_spp=32)
 
 
+def _sphere_sunk_into_a_floor_far_from_the_origin():
+    """scenes.sunk_sphere with everything moved 600 units along x; moved along y. Shadow offsets
+    grow with the coordinates: within offset / sine of their angle of the curve where the sphere
+    meets the floor, either surface's rendered shadow rays start inside the other mesh, so the
+    image is dark on both sides there, a band a fifth of a pixel wide here."""
+    sc = scenes.sunk_sphere(SIZE)
+    far = np.array([600.0, 0.0, 0.0])
+    meshes = [torchigd.Mesh(m.vertices + far, m.faces, albedo=m.albedo) for m in sc.meshes]
+    cam = torchigd.Camera.look_at(eye=tuple(far + (0.0, 0.9, 2.2)), target=tuple(far + (0.0, -0.15, 0.0)), fov=30.0,
+                                  width=SIZE, height=SIZE)
+    return meshes, cam, [torchigd.PointLight(tuple(far + (0.2, 1.0, 2.2)), 6.0)], 1, 2.2
+
+
+def test_an_intersection_curve_far_from_the_origin_keeps_its_gradient():
+    """The curve's two sides were shaded a quarter of a segment off it, inside that dark band once
+    the band outgrew it: both read dark and the samples gave nothing (the gradient read half its
+    finite differences 600 units out, 2 % low at 200; 34 % low in this view). The sides are now
+    taken just outside the band, where the image's jumps are. Float32 quantises the translated
+    vertices to about a seventy-fifth of the finite differences' step here: tolerance 4 %."""
+    _moved_along_its_axis_matches_fd(_sphere_sunk_into_a_floor_far_from_the_origin, 8, 8, rel=0.04, grad_spp=32)
+
+
 def _small_sphere_over_a_flat_low_poly_sphere_moved_along_z():
     """The small sphere over the 320-face icosphere flat-shaded, under the point light; moved along z."""
     return _small_sphere_over_a_smooth_low_poly_sphere(axis=2, smooth=False)
