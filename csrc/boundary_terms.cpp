@@ -147,12 +147,15 @@ Vec3 nudged_light(LightKind kind, const Vec3& lv, const Settings& s, const Param
     return lv + (kLightNudge * reach) * ua;
 }
 
-// Whether faces f and g of `mesh` share a vertex id (a seam's copies do not).
+// Whether faces f and g of `mesh` share a vertex, by welded position: the copies of a vertex
+// along a UV or normal seam are one (by input ids the faces across a seam shared none, and a
+// shadow sample whose rendered edge crossed one stayed off it: 1.5 % low on a seamed sphere).
 bool share_a_vertex(const MeshBVH& mesh, uint32_t f, uint32_t g) {
+    const std::vector<uint32_t>& weld = mesh.edges().weld;
     const uint32_t *a = mesh.face(f), *b = mesh.face(g);
     for (int i = 0; i < 3; ++i)
         for (int j = 0; j < 3; ++j)
-            if (a[i] == b[j]) return true;
+            if (weld[a[i]] == weld[b[j]]) return true;
     return false;
 }
 

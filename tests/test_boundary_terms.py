@@ -218,6 +218,29 @@ def test_a_shadow_edge_on_a_smooth_receiver_moves_as_the_image_shows_it(scene):
     _moved_along_its_axis_matches_fd(scene, 32, 32, rel=0.01, grad_spp=64)
 
 
+def test_a_seam_on_a_smooth_receiver_leaves_its_shadow_gradient_unchanged():
+    """The smooth receiver of the sun scene split at every vertex (how a UV-mapped mesh stores its
+    seams), its normals given per corner: the same surface and image, so the same gradient. Where a
+    shadow sample's rendered edge point lies on the face beside its hit, that face is accepted when
+    the two share a vertex; by input ids no face shared one across a seam, those samples stayed off
+    the rendered edge, and the seamed receiver read 1 % below the welded one (1.5 % from its
+    finite differences against 0.6 %). Vertices are now compared by welded position."""
+    sun = [torchigd.DirectionalLight(SUN, 1.5), torchigd.AmbientLight(0.1)]
+    welded, cam, lights, axis, _ = _small_sphere_over_a_smooth_low_poly_sphere(axis=2, lights=sun)
+    big = welded[1]
+    normals = trimesh.Trimesh(big.vertices, big.faces, process=False).vertex_normals[big.faces].reshape(-1, 3)
+    split = torchigd.Mesh(big.vertices[big.faces].reshape(-1, 3), np.arange(3 * len(big.faces)).reshape(-1, 3),
+                          albedo=big.albedo, normals=normals)
+    seamed = [welded[0], split]
+    img = torchigd.render(welded, cam, {}, lights=lights, spp=16).double()
+    assert torch.equal(torchigd.render(seamed, cam, {}, lights=lights, spp=16).double(), img)
+    d = torch.zeros(2, 3, dtype=F64)
+    d[0, axis] = 1.0
+    w = 2 * img / img.numel()
+    a, b = (scalar_grad(m, cam, lights, "translation", d, w, spp=16, seeds=range(3), edge_spp=32) for m in (welded, seamed))
+    assert np.allclose(b, a, rtol=1e-9, atol=0), (a, b)
+
+
 def _small_sphere_over_a_smooth_sphere_far_from_the_origin():
     """The smooth-sphere scene under the sun, everything moved 2000 units up and 1000 back: shadow
     offsets grow with the coordinates (2 % of the scene's size here). Moved along z."""
