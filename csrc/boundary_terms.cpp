@@ -52,6 +52,17 @@ constexpr double kFeatureGap = 1e-4;
 // The points where the two surfaces of an intersection curve are shaded lie this
 // many shadow-ray offsets off the curve (divided by the sine of their angle).
 constexpr double kSideOffsets = 20.0;
+// A smooth receiver's rendered shadow edge point is solved by kLiftSteps fixed-point steps (each
+// moves the terminator point with p). A fixed count, not a tolerance: the point stays a smooth
+// function of the poses (where rounding decided the count, a fit split over two processes left
+// the single-process one by 1e-6). Three steps left it up to 3 % of a face off on an 80-face
+// sphere, so that points near a face edge were solved across it from both faces and dropped as
+// on neither (1.5 % of the samples; the shadow gradient read 2.6 % low); six settle it there.
+// A step that moves p more than twice as far as the one before ends them at the point before it:
+// where the light grazes the face each step moved p further off it (to 1e13 after seven steps on
+// the bunny), while where the start point's clamp to the face switches it alternates, unharmed.
+constexpr int kLiftSteps = 6;
+constexpr double kMaxCoordinate = 1e15;  // the Python boundary's bound on coordinates (_checks.py)
 constexpr double kBandMargin = 0.25;  // see make_intersection: how far outside the dark band, in eps / sin
 constexpr int64_t kMaxSamples = int64_t{1} << 24;
 // Shadow samples per unit of budget (the occluder edges' projected length times
@@ -164,8 +175,9 @@ bool share_a_vertex(const MeshBVH& mesh, uint32_t f, uint32_t g) {
 // eps n (hit_record.h: shadow_ray; n the geometric normal, toward the camera), so p sits where
 // that origin lies on the sample's ray from the light, not where the ray meets the face. Moves
 // the receiver record at xw (Embree's float hit) there, solved from the ray's meeting with the
-// face's plane in double (a float hit on a large face is coarse); the start point's offset from
-// p varies slowly over a face, so a smooth mesh takes three steps, a flat one one. A sample left
+// face's plane in double (a float hit on a large face is coarse); on a smooth mesh the start
+// point's offset from p varies over the face, so the solve is iterated until it settles (see
+// kLiftSteps); a flat mesh takes one step. A sample left
 // on the geometric edge sat off the rendered one: beside a 1000-unit ground quad (eps ~ 1e-6 of
 // its size) a small occluder's shadow gradient read half its finite differences, and on a
 // smooth low-poly sphere 10 % off. Where p would leave the face it is solved again on the face
@@ -195,14 +207,19 @@ bool on_rendered_shadow_edge(const TopLevel& top, const Settings& s, const Param
             return b1 >= 0 && b2 >= 0 && b1 + b2 <= 1;
         };
         x = origin + (dot(n, v0 - origin) / nu) * u;  // where the ray meets the face's plane
-        for (int step = 0; step < (look.smooth() ? 3 : 1); ++step) {
+        double last_move = INFINITY;
+        for (int step = 0; step < (look.smooth() ? kLiftSteps : 1); ++step) {
             Vec3 ns_w, start = x;  // a flat mesh's rays start at the point itself
             if (look.smooth()) {
                 place(x);
                 shading_frame(mesh, look, at, R, pivot, t, x, n, ns_w, start);
             }
             lift = shadow_ray_origin(s, m, x, n, start) - x;
-            x = origin + (dot(n, v0 + lift - origin) / nu) * u - lift;
+            const Vec3 next = origin + (dot(n, v0 + lift - origin) / nu) * u - lift;
+            const double moved = length(next - x);
+            if (!(moved <= 2 * last_move)) break;  // moving off: see kLiftSteps
+            x = next;
+            last_move = moved;
         }
         return place(x);
     };
@@ -215,6 +232,7 @@ bool on_rendered_shadow_edge(const TopLevel& top, const Settings& s, const Param
         // nearest surface there (from above, an occluder closer than the stretch was hit); and a
         // face beside the first only (on one mesh the occluder's faces are no receiver)
         const double reach = 4 * length(lift) + s.ray_eps(m);
+        if (!(reach < kMaxCoordinate && max_abs(x) < kMaxCoordinate)) return true;  // a light grazing the face
         const SingleHit h = first_hit(top, x - reach * u, u, 0.0, 2 * reach);
         Vec3 xn, nn;
         if (!h.hit || static_cast<int>(h.mesh) != m || h.face == rec.face || !share_a_vertex(mesh, h.face, rec.face) ||

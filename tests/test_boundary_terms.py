@@ -168,11 +168,12 @@ def _small_sphere_over_a_large_ground_quad():
     return [scenes.sphere(0.05), ground], cam, [torchigd.PointLight((0.02, 0.5, 0.01), 1.0)], 0, 1.27
 
 
-def _small_sphere_over_a_smooth_low_poly_sphere(axis=1, lights=None, smooth=True, far=(0.0, 0.0, 0.0)):
-    """A smooth-shaded icosphere of 320 faces: its rendered shadow rays start from its terminator
-    points, off its flat faces by up to a pixel. Moved along y. `far`: everything moved by it."""
+def _small_sphere_over_a_smooth_low_poly_sphere(axis=1, lights=None, smooth=True, far=(0.0, 0.0, 0.0), subdivisions=2):
+    """A smooth-shaded icosphere of 320 faces (80 with subdivisions=1): its rendered shadow rays start
+    from its terminator points, off its flat faces by up to a pixel. Moved along y. `far`: everything
+    moved by it."""
     far = np.asarray(far, float)
-    ball = trimesh.creation.icosphere(subdivisions=2, radius=0.5)
+    ball = trimesh.creation.icosphere(subdivisions=subdivisions, radius=0.5)
     big = torchigd.Mesh(ball.vertices + np.array([0.0, -0.6, 0.0]) + far, ball.faces, albedo=(0.6, 0.6, 0.55),
                         smooth=smooth)
     cam = torchigd.Camera.look_at(eye=tuple(far + (0.0, 0.6, 0.9)), target=tuple(far + (0.0, -0.1, 0.0)), fov=20.0,
@@ -203,8 +204,17 @@ def _small_sphere_over_a_smooth_low_poly_sphere_under_a_sun_moved_along_z():
     return _small_sphere_over_a_smooth_low_poly_sphere(axis=2, lights=sun)
 
 
+def _small_sphere_over_an_80_face_smooth_sphere_under_a_sun_moved_along_z():
+    """The sun scene over an 80-face receiver, whose terminator points stand far off its faces; the
+    finite differences at an eighth of a pixel (at a quarter their truncation error is 1 % here)."""
+    sun = [torchigd.DirectionalLight(SUN, 1.5), torchigd.AmbientLight(0.1)]
+    meshes, cam, lights, axis, distance = _small_sphere_over_a_smooth_low_poly_sphere(axis=2, lights=sun, subdivisions=1)
+    return meshes, cam, lights, axis, distance / 2
+
+
 @pytest.mark.parametrize("scene", [_small_sphere_over_a_smooth_low_poly_sphere_moved_along_z,
-                                   _small_sphere_over_a_smooth_low_poly_sphere_under_a_sun_moved_along_z])
+                                   _small_sphere_over_a_smooth_low_poly_sphere_under_a_sun_moved_along_z,
+                                   _small_sphere_over_an_80_face_smooth_sphere_under_a_sun_moved_along_z])
 def test_a_shadow_edge_on_a_smooth_receiver_moves_as_the_image_shows_it(scene):
     """On a smooth receiver the image's shadow edge is where the terminator points, which stand off
     the faces and tilt against them, meet the shadow boundary. Its motion is the map that solves
@@ -213,8 +223,10 @@ def test_a_shadow_edge_on_a_smooth_receiver_moves_as_the_image_shows_it(scene):
     ray leaves (2 % high at the point itself), and the test that the shadowed side is visible is
     made beside the rendered edge, not a pixel away at the geometric one (2 % high). Under the sun
     (3.6 % high before), where a tenth of the rendered edge points lie on the face beside the
-    geometric hit's, those are solved there (1.3 % low when left at the hit). Finite differences
-    at a quarter pixel; tolerance 1 % plus three standard errors."""
+    geometric hit's, those are solved there (1.3 % low when left at the hit). On the 80-face
+    receiver the point is solved until it settles: after three fixed steps it was still up to 3 %
+    of a face off, points near a face edge were solved across it from both faces and dropped
+    (2.6 % low). Finite differences at a quarter pixel; tolerance 1 % plus three standard errors."""
     _moved_along_its_axis_matches_fd(scene, 32, 32, rel=0.01, grad_spp=64)
 
 
