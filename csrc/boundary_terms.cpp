@@ -50,8 +50,11 @@ constexpr double kLightNudge = 1e-5;
 constexpr double kFloatGap = 2e-6;
 constexpr double kFeatureGap = 1e-4;
 // The points where the two surfaces of an intersection curve are shaded lie this
-// many shadow-ray offsets off the curve (divided by the sine of their angle).
-constexpr double kSideOffsets = 20.0;
+// many shadow-ray offsets off the curve (divided by the sine of their angle): as close as
+// keeps their shadow rays outside the other mesh (kBandMargin), since the side values can
+// change fast beside the curve (where a shadow boundary meets it at a shallow angle, the
+// gradient moved linearly with this distance: 20 offsets read 17 % low, 2 read 6 %).
+constexpr double kSideOffsets = 2.0;
 // A smooth receiver's rendered shadow edge point is solved by kLiftSteps fixed-point steps (each
 // moves the terminator point with p). A fixed count, not a tolerance: the point stays a smooth
 // function of the poses (where rounding decided the count, a fit split over two processes left

@@ -292,6 +292,24 @@ def test_an_intersection_curve_far_from_the_origin_keeps_its_gradient():
     _moved_along_its_axis_matches_fd(_sphere_sunk_into_a_floor_far_from_the_origin, 8, 8, rel=0.04, grad_spp=32)
 
 
+def _sphere_sunk_into_a_floor_under_a_sun_from_the_front():
+    """scenes.sunk_sphere's geometry lit along (-0.3, -1, -0.6) with ambient 0.1, seen from the
+    front; moved along y. The sun's terminator crosses the contact circle on its visible arc."""
+    sc = scenes.sunk_sphere(SIZE)
+    cam = torchigd.Camera.look_at(eye=(0.0, 0.9, 2.2), target=(0.0, -0.15, 0.0), fov=30.0, width=SIZE, height=SIZE)
+    return sc.meshes, cam, [torchigd.DirectionalLight((-0.3, -1.0, -0.6), 1.5), torchigd.AmbientLight(0.1)], 1, 2.2
+
+
+def test_an_intersection_curve_is_shaded_close_beside_it():
+    """Where the sun's terminator crosses the curve, the floor's shadow boundary meets the curve
+    at a shallow angle, so the sides' values change with their distance from it: the intersection
+    term grew linearly with that distance (20 shadow offsets / sine: the gradient read 17 % low,
+    26 % with the floor 40 wide, whose offset is ten times larger). The sides are now 2 offsets
+    off, still outside the band where their shadow rays would start inside the other mesh. About
+    6 % is left, which does not follow the offset (README, Limits): the tolerance is 10 %."""
+    _moved_along_its_axis_matches_fd(_sphere_sunk_into_a_floor_under_a_sun_from_the_front, 8, 8, rel=0.10, grad_spp=32)
+
+
 def _small_sphere_over_a_flat_low_poly_sphere_moved_along_z():
     """The small sphere over the 320-face icosphere flat-shaded, under the point light; moved along z."""
     return _small_sphere_over_a_smooth_low_poly_sphere(axis=2, smooth=False)
