@@ -179,8 +179,8 @@ bool share_a_vertex(const MeshBVH& mesh, uint32_t f, uint32_t g) {
 // that origin lies on the sample's ray from the light, not where the ray meets the face. Moves
 // the receiver record at xw (Embree's float hit) there, solved from the ray's meeting with the
 // face's plane in double (a float hit on a large face is coarse); on a smooth mesh the start
-// point's offset from p varies over the face, so the solve is iterated until it settles (see
-// kLiftSteps); a flat mesh takes one step. A sample left
+// point's offset from p varies over the face, so the solve takes kLiftSteps fixed-point steps,
+// a flat mesh one. A sample left
 // on the geometric edge sat off the rendered one: beside a 1000-unit ground quad (eps ~ 1e-6 of
 // its size) a small occluder's shadow gradient read half its finite differences, and on a
 // smooth low-poly sphere 10 % off. Where p would leave the face it is solved again on the face

@@ -230,10 +230,11 @@ def crossing_cards(size=64, one_mesh=True) -> Scene:
                  0.5 * _pixel(cam, 2.4))
 
 
-def unwelded(mesh: torchigd.Mesh) -> torchigd.Mesh:
-    """The same surface with every face on its own three vertices (how STL and flat-shaded glTF store it)."""
+def unwelded(mesh: torchigd.Mesh, normals=None) -> torchigd.Mesh:
+    """The same surface with every face on its own three vertices (how STL and flat-shaded glTF store it);
+    `normals`: (F, 3, 3) per corner, to keep it smooth-shaded (a seam at every edge, as UV-mapped files store them)."""
     return torchigd.Mesh(mesh.vertices[mesh.faces].reshape(-1, 3), np.arange(3 * len(mesh.faces)).reshape(-1, 3),
-                         albedo=mesh.albedo, pivot=mesh.pivot)
+                         albedo=mesh.albedo, pivot=mesh.pivot, normals=normals)
 
 
 ROBUSTNESS = {

@@ -198,16 +198,20 @@ def _small_sphere_over_a_smooth_low_poly_sphere_moved_along_z():
 SUN = (-0.5, -1.0, -0.3)
 
 
+def _sun_and_ambient():
+    return [torchigd.DirectionalLight(SUN, 1.5), torchigd.AmbientLight(0.1)]
+
+
 def _small_sphere_over_a_smooth_low_poly_sphere_under_a_sun_moved_along_z():
     """The same under a directional light (its samples' rays start at the occluder's edge)."""
-    sun = [torchigd.DirectionalLight(SUN, 1.5), torchigd.AmbientLight(0.1)]
+    sun = _sun_and_ambient()
     return _small_sphere_over_a_smooth_low_poly_sphere(axis=2, lights=sun)
 
 
 def _small_sphere_over_an_80_face_smooth_sphere_under_a_sun_moved_along_z():
     """The sun scene over an 80-face receiver, whose terminator points stand far off its faces; the
     finite differences at an eighth of a pixel (at a quarter their truncation error is 1 % here)."""
-    sun = [torchigd.DirectionalLight(SUN, 1.5), torchigd.AmbientLight(0.1)]
+    sun = _sun_and_ambient()
     meshes, cam, lights, axis, distance = _small_sphere_over_a_smooth_low_poly_sphere(axis=2, lights=sun, subdivisions=1)
     return meshes, cam, lights, axis, distance / 2
 
@@ -224,9 +228,8 @@ def test_a_shadow_edge_on_a_smooth_receiver_moves_as_the_image_shows_it(scene):
     made beside the rendered edge, not a pixel away at the geometric one (2 % high). Under the sun
     (3.6 % high before), where a tenth of the rendered edge points lie on the face beside the
     geometric hit's, those are solved there (1.3 % low when left at the hit). On the 80-face
-    receiver the point is solved until it settles: after three fixed steps it was still up to 3 %
-    of a face off, points near a face edge were solved across it from both faces and dropped
-    (2.6 % low). Finite differences at a quarter pixel; tolerance 1 % plus three standard errors."""
+    receiver the point takes six fixed-point steps: after three it was still up to 3 % of a face
+    off, points near a face edge were solved across it from both faces and dropped (2.6 % low). Finite differences at a quarter pixel; tolerance 1 % plus three standard errors."""
     _moved_along_its_axis_matches_fd(scene, 32, 32, rel=0.01, grad_spp=64)
 
 
@@ -237,13 +240,11 @@ def test_a_seam_on_a_smooth_receiver_leaves_its_shadow_gradient_unchanged():
     the two share a vertex; by input ids no face shared one across a seam, those samples stayed off
     the rendered edge, and the seamed receiver read 1 % below the welded one (1.5 % from its
     finite differences against 0.6 %). Vertices are now compared by welded position."""
-    sun = [torchigd.DirectionalLight(SUN, 1.5), torchigd.AmbientLight(0.1)]
+    sun = _sun_and_ambient()
     welded, cam, lights, axis, _ = _small_sphere_over_a_smooth_low_poly_sphere(axis=2, lights=sun)
     big = welded[1]
-    normals = trimesh.Trimesh(big.vertices, big.faces, process=False).vertex_normals[big.faces].reshape(-1, 3)
-    split = torchigd.Mesh(big.vertices[big.faces].reshape(-1, 3), np.arange(3 * len(big.faces)).reshape(-1, 3),
-                          albedo=big.albedo, normals=normals)
-    seamed = [welded[0], split]
+    normals = trimesh.Trimesh(big.vertices, big.faces, process=False).vertex_normals[big.faces]
+    seamed = [welded[0], scenes.unwelded(big, normals=normals)]
     img = torchigd.render(welded, cam, {}, lights=lights, spp=16).double()
     assert torch.equal(torchigd.render(seamed, cam, {}, lights=lights, spp=16).double(), img)
     d = torch.zeros(2, 3, dtype=F64)
@@ -296,8 +297,7 @@ def _sphere_sunk_into_a_floor_under_a_sun_from_the_front():
     """scenes.sunk_sphere's geometry lit along (-0.3, -1, -0.6) with ambient 0.1, seen from the
     front; moved along y. The sun's terminator crosses the contact circle on its visible arc."""
     sc = scenes.sunk_sphere(SIZE)
-    cam = torchigd.Camera.look_at(eye=(0.0, 0.9, 2.2), target=(0.0, -0.15, 0.0), fov=30.0, width=SIZE, height=SIZE)
-    return sc.meshes, cam, [torchigd.DirectionalLight((-0.3, -1.0, -0.6), 1.5), torchigd.AmbientLight(0.1)], 1, 2.2
+    return sc.meshes, sc.cam, [torchigd.DirectionalLight((-0.3, -1.0, -0.6), 1.5), torchigd.AmbientLight(0.1)], 1, 2.2
 
 
 def test_an_intersection_curve_is_shaded_close_beside_it():
